@@ -1,0 +1,26 @@
+"""evprep: event-camera driving recordings → training-ready place-recognition datasets.
+
+The library never prints or exits; errors are :class:`evprep.errors.EvprepError` subclasses. It never
+imports torch, so it installs and runs on machines that only convert data.
+"""
+
+__version__ = "0.1.0"
+
+from evprep.errors import ConfigError, EvprepError, FormatError, ShardError, SourceError, SplitError  # noqa: E402
+from evprep.events import EventChunk  # noqa: E402
+from evprep.geo import PoseTrack  # noqa: E402
+from evprep.recording import Recording, RecordingWriter  # noqa: E402
+
+__all__ = [
+    "ConfigError",
+    "EventChunk",
+    "EvprepError",
+    "FormatError",
+    "PoseTrack",
+    "Recording",
+    "RecordingWriter",
+    "ShardError",
+    "SourceError",
+    "SplitError",
+    "__version__",
+]

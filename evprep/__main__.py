@@ -1,0 +1,3 @@
+from evprep.cli import main
+
+main(prog_name="evprep")

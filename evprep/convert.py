@@ -1,0 +1,122 @@
+"""Source → recording file: the format-independent part of ``evprep convert``."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from evprep.errors import SourceError
+from evprep.events import MonotonicGuard
+from evprep.geo import path_length
+from evprep.recording import DEFAULT_CODEC, RecordingWriter
+from evprep.sources.base import Source
+
+FRAME_BATCH = 32
+
+
+@dataclass
+class ConvertSummary:
+    output: Path
+    events: int
+    frames: int
+    poses: int
+    duration_s: float
+    distance_m: float
+    crs: str
+    counts: dict[str, int] = field(default_factory=dict)
+    seconds: float = 0.0
+
+    def lines(self) -> list[str]:
+        rate = self.events / self.seconds / 1e6 if self.seconds > 0 else float("nan")
+        out = [
+            f"wrote {self.output}",
+            f"  events {self.events:,} over {self.duration_s:.1f} s, frames {self.frames:,}, poses {self.poses:,}"
+            f" ({self.crs}, {self.distance_m:,.0f} m)",
+            f"  converted in {self.seconds:.1f} s ({rate:.1f} M events/s)",
+        ]
+        skipped = {k: v for k, v in sorted(self.counts.items()) if v}
+        if skipped:
+            out.append("  skipped or repaired: " + ", ".join(f"{k} {v:,}" for k, v in skipped.items()))
+        return out
+
+
+def convert(
+    source: Source,
+    output: str | Path,
+    *,
+    frames: bool = True,
+    codec: str = DEFAULT_CODEC,
+    overwrite: bool = False,
+    progress: bool = True,
+    source_files: list[Path] | None = None,
+    extra_attrs: dict[str, Any] | None = None,
+) -> ConvertSummary:
+    """Stream ``source`` into a recording file at ``output`` (published atomically)."""
+    started = time.perf_counter()
+    output = Path(output)
+    # Poses first: they are small, and a source without usable positions should fail before the
+    # expensive event pass.
+    track = source.poses()
+    if len(track) < 2:
+        raise SourceError("fewer than two valid position fixes; nothing to align the events with",
+                          path=source_files[0] if source_files else None)
+    guard = MonotonicGuard()
+    with RecordingWriter(
+        output, sensor_size=source.sensor_size, source_format=source.name, source_files=source_files,
+        codec=codec, overwrite=overwrite,
+    ) as writer:
+        bar = tqdm(desc=f"events {output.name}", unit="ev", unit_scale=True, disable=not progress, leave=False)
+        for chunk in source.events():
+            chunk = guard.apply(chunk)
+            writer.add_events(chunk)
+            bar.update(len(chunk))
+        bar.close()
+        span = writer.time_range
+        if span is None:
+            raise SourceError("the recording has no events", path=source_files[0] if source_files else None)
+        if track.t[-1] < span[0] or track.t[0] > span[1]:
+            raise SourceError(
+                f"position fixes ({_fmt_range(track.t[0], track.t[-1])}) do not overlap the events "
+                f"({_fmt_range(*span)}); check the clocks or the --gt file",
+                path=source_files[0] if source_files else None,
+            )
+        n_frames = 0
+        if frames:
+            fbar = tqdm(desc=f"frames {output.name}", unit="frame", disable=not progress, leave=False)
+            batch_t: list[int] = []
+            batch_img: list[np.ndarray] = []
+            for frame in source.frames():
+                batch_t.append(frame.t)
+                batch_img.append(frame.image)
+                if len(batch_t) == FRAME_BATCH:
+                    writer.add_frames(np.array(batch_t), np.stack(batch_img))
+                    n_frames += len(batch_t)
+                    fbar.update(len(batch_t))
+                    batch_t, batch_img = [], []
+            if batch_t:
+                writer.add_frames(np.array(batch_t), np.stack(batch_img))
+                n_frames += len(batch_t)
+                fbar.update(len(batch_t))
+            fbar.close()
+        writer.set_poses(track)
+        counts = {**source.counts(), **guard.counts()}
+        writer.add_counts(counts)
+        writer.set_attr("source", source.describe())
+        for key, value in (extra_attrs or {}).items():
+            writer.set_attr(key, value)
+        n_events = writer.n_events
+        writer.commit()
+    return ConvertSummary(
+        output=output, events=n_events, frames=n_frames, poses=len(track),
+        duration_s=(span[1] - span[0]) / 1e6, distance_m=path_length(track), crs=track.crs,
+        counts=counts, seconds=time.perf_counter() - started,
+    )
+
+
+def _fmt_range(t0: int, t1: int) -> str:
+    return f"{int(t0) / 1e6:.3f}–{int(t1) / 1e6:.3f} s"

@@ -1,0 +1,58 @@
+"""``evprep info``: a human summary of a recording file."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+from pathlib import Path
+from typing import Any
+
+from evprep.geo import path_length
+from evprep.recording import Recording
+
+
+def recording_summary(path: Path) -> dict[str, Any]:
+    with Recording(path) as rec:
+        t0, t1 = rec.time_range()
+        track = rec.poses()
+        duration = (t1 - t0) / 1e6
+        files = json.loads(rec.attrs.get("source_files", "[]"))
+        return {
+            "path": str(path),
+            "format_version": int(rec.attrs["format_version"]),
+            "source_format": rec.source_format,
+            "source_files": [f["name"] for f in files],
+            "sensor_size": rec.sensor_size,
+            "start_us": t0,
+            "duration_s": duration,
+            "events": rec.n_events,
+            "event_rate": rec.n_events / duration if duration > 0 else 0.0,
+            "poses": len(track),
+            "pose_rate_hz": (len(track) - 1) / ((track.t[-1] - track.t[0]) / 1e6) if len(track) > 1 else 0.0,
+            "crs": rec.crs,
+            "distance_m": path_length(track),
+            "frames": rec.n_frames,
+            "compression": str(rec.attrs.get("compression", "unknown")),
+            "counts": rec.counts,
+            "file_size": path.stat().st_size,
+        }
+
+
+def format_summary(s: dict[str, Any]) -> list[str]:
+    start = dt.datetime.fromtimestamp(s["start_us"] / 1e6, tz=dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC")
+    skipped = {k: v for k, v in sorted(s["counts"].items()) if v}
+    width, height = s["sensor_size"]
+    lines = [
+        s["path"],
+        f"  source      {s['source_format']} ({', '.join(s['source_files']) or 'no files recorded'})",
+        f"  sensor      {width} x {height}",
+        f"  start       {start}",
+        f"  duration    {s['duration_s']:.2f} s",
+        f"  events      {s['events']:,} ({s['event_rate'] / 1e3:,.1f} k events/s)",
+        f"  poses       {s['poses']:,} ({s['pose_rate_hz']:.1f} Hz, {s['crs']})",
+        f"  distance    {s['distance_m']:,.1f} m",
+        f"  frames      {s['frames']:,}",
+        f"  file        {s['file_size'] / 1e6:,.1f} MB ({s['compression']})",
+        "  skipped     " + (", ".join(f"{k} {v:,}" for k, v in skipped.items()) if skipped else "nothing"),
+    ]
+    return lines

@@ -1,0 +1,396 @@
+"""The recording file: one HDF5 file per traversal, written by ``convert`` (DESIGN §4).
+
+Layout (the event part is DSEC's, so DSEC and tonic tooling read it)::
+
+    /events/x, /events/y   uint16   pixel column, row; (0, 0) top-left
+    /events/t              int64    µs since /t_offset
+    /events/p              uint8    1 = ON, 0 = OFF
+    /t_offset              int64    absolute µs of the first event
+    /ms_to_idx             uint64   first event index with t >= 1000·ms; the last entry is the event count
+    /poses/{t, lat, lon, alt, easting, northing}
+    /frames/image (M, H, W) uint8, /frames/t (M,) int64    (optional)
+
+Root attributes: ``format``, ``format_version``, ``sensor_width``, ``sensor_height``, ``source_format``,
+``source_files`` (JSON: name, size), ``source`` (JSON provenance), ``crs``, ``evprep_version``,
+``counts`` (JSON: skipped/repaired items), ``compression`` and ``requires_hdf5plugin``.
+
+The writer works on ``<name>.partial`` beside the final path and renames it only when everything is
+written, so an interrupted conversion never leaves a file that looks complete.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import h5py
+import hdf5plugin  # noqa: F401  (registers the Blosc filters for reading compressed recordings)
+import numpy as np
+
+from evprep import __version__
+from evprep.errors import EvprepError, FormatError
+from evprep.events import EventChunk, MsIndexBuilder
+from evprep.geo import LOCAL_CRS, PoseTrack
+
+FORMAT_NAME = "evprep.recording"
+FORMAT_VERSION = 1
+EVENT_CHUNK_ELEMENTS = 1 << 18  # HDF5 chunk of the event datasets: 256 Ki events (≈ 0.5–2 MB per array)
+
+
+@dataclass(frozen=True)
+class Codec:
+    """An HDF5 filter choice for the event and frame datasets."""
+
+    name: str
+    needs_hdf5plugin: bool
+
+    def dataset_kwargs(self) -> dict[str, Any]:
+        if self.name == "none":
+            return {}
+        if self.name == "lzf":
+            return {"compression": "lzf", "shuffle": True}
+        if self.name.startswith("gzip-"):
+            return {"compression": "gzip", "compression_opts": int(self.name.split("-")[1]), "shuffle": True}
+        if self.name.startswith("blosc-"):
+            cname = self.name.split("-", 1)[1]
+            return dict(hdf5plugin.Blosc(cname=cname, clevel=5, shuffle=hdf5plugin.Blosc.SHUFFLE))
+        raise ValueError(self.name)
+
+
+CODECS: dict[str, Codec] = {
+    c.name: c
+    for c in (
+        Codec("none", False),
+        Codec("lzf", False),
+        Codec("gzip-1", False),
+        Codec("gzip-4", False),
+        Codec("blosc-lz4", True),
+        Codec("blosc-zstd", True),
+    )
+}
+#: Chosen by pipelines/bench/bench_compression.py (see the README's performance table).
+DEFAULT_CODEC = "blosc-zstd"
+
+
+def partial_path(path: Path) -> Path:
+    return path.with_name(path.name + ".partial")
+
+
+class RecordingWriter:
+    """Streams one recording file; use as a context manager and call :meth:`commit` at the end.
+
+    Leaving the ``with`` block without ``commit()`` (an exception, an interrupt) deletes the partial file.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        *,
+        sensor_size: tuple[int, int],
+        source_format: str,
+        source_files: list[Path] | None = None,
+        codec: str = DEFAULT_CODEC,
+        overwrite: bool = False,
+    ) -> None:
+        self.path = Path(path)
+        if self.path.exists() and not overwrite:
+            raise EvprepError("output exists (use --overwrite to replace it)", path=self.path)
+        if codec not in CODECS:
+            raise EvprepError(f"unknown compression {codec!r}; choose one of {', '.join(CODECS)}")
+        if not self.path.parent.is_dir():
+            raise EvprepError("output folder does not exist", path=self.path.parent)
+        self.codec = CODECS[codec]
+        self.sensor_size = sensor_size
+        self._tmp = partial_path(self.path)
+        self._tmp.unlink(missing_ok=True)  # left over by an interrupted run: start again
+        self._h5 = h5py.File(self._tmp, "w")
+        self._closed = False
+        self._n_events = 0
+        self._n_frames = 0
+        self._t_offset: int | None = None
+        self._last_t: int | None = None
+        self._ms = MsIndexBuilder()
+        self._counts: dict[str, int] = {}
+        self._has_poses = False
+        width, height = sensor_size
+        attrs = self._h5.attrs
+        attrs["format"] = FORMAT_NAME
+        attrs["format_version"] = FORMAT_VERSION
+        attrs["sensor_width"] = int(width)
+        attrs["sensor_height"] = int(height)
+        attrs["source_format"] = source_format
+        attrs["source_files"] = json.dumps(
+            [{"name": p.name, "size": p.stat().st_size if p.is_file() else None} for p in (source_files or [])]
+        )
+        attrs["evprep_version"] = __version__
+        attrs["compression"] = self.codec.name
+        attrs["requires_hdf5plugin"] = self.codec.needs_hdf5plugin
+        kw = self.codec.dataset_kwargs()
+        ev = self._h5.create_group("events")
+        for name, dtype in (("x", "<u2"), ("y", "<u2"), ("t", "<i8"), ("p", "u1")):
+            ev.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dtype, chunks=(EVENT_CHUNK_ELEMENTS,), **kw)
+
+    # -- events ---------------------------------------------------------------------------------
+    def add_events(self, chunk: EventChunk) -> None:
+        """Append a time-ordered chunk; its first event must not be older than the last one written."""
+        n = len(chunk)
+        if n == 0:
+            return
+        if self._t_offset is None:
+            self._t_offset = int(chunk.t[0])
+        if self._last_t is not None and int(chunk.t[0]) < self._last_t:
+            raise ValueError("event chunks must be appended in time order (use MonotonicGuard)")
+        t_rel = chunk.t - self._t_offset
+        ev = self._h5["events"]
+        start = self._n_events
+        for name, arr in (("x", chunk.x), ("y", chunk.y), ("t", t_rel), ("p", chunk.p)):
+            ds = ev[name]
+            ds.resize((start + n,))
+            ds[start:] = arr
+        self._ms.add(t_rel)
+        self._n_events += n
+        self._last_t = int(chunk.t[-1])
+
+    @property
+    def n_events(self) -> int:
+        return self._n_events
+
+    @property
+    def time_range(self) -> tuple[int, int] | None:
+        """Absolute µs of the first and last event written so far."""
+        if self._t_offset is None or self._last_t is None:
+            return None
+        return self._t_offset, self._last_t
+
+    # -- frames ---------------------------------------------------------------------------------
+    def add_frames(self, t: np.ndarray, images: np.ndarray) -> None:
+        """Append intensity frames (absolute µs, uint8 (M, H, W) at the sensor size)."""
+        if len(t) == 0:
+            return
+        width, height = self.sensor_size
+        images = np.asarray(images)
+        if images.ndim != 3 or images.shape[1:] != (height, width):
+            raise ValueError(f"frames must be (M, {height}, {width}), got {images.shape}")
+        if "frames" not in self._h5:
+            grp = self._h5.create_group("frames")
+            grp.create_dataset(
+                "image", shape=(0, height, width), maxshape=(None, height, width), dtype="u1",
+                chunks=(1, height, width), **self.codec.dataset_kwargs(),
+            )
+            grp.create_dataset("t", shape=(0,), maxshape=(None,), dtype="<i8", chunks=(4096,))
+        grp = self._h5["frames"]
+        m = len(t)
+        grp["image"].resize((self._n_frames + m, height, width))
+        grp["image"][self._n_frames :] = images.astype(np.uint8, copy=False)
+        grp["t"].resize((self._n_frames + m,))
+        grp["t"][self._n_frames :] = np.asarray(t, np.int64)
+        self._n_frames += m
+
+    # -- poses and attributes -------------------------------------------------------------------
+    def set_poses(self, track: PoseTrack) -> None:
+        grp = self._h5.require_group("poses")
+        for name in ("t", "lat", "lon", "alt", "easting", "northing"):
+            if name in grp:
+                del grp[name]
+            data = getattr(track, name)
+            grp.create_dataset(name, data=np.asarray(data, np.int64 if name == "t" else np.float64))
+        self._h5.attrs["crs"] = track.crs
+        self._has_poses = True
+
+    def add_counts(self, counts: dict[str, int]) -> None:
+        """Record skipped/repaired items (summed with counts added before)."""
+        for key, value in counts.items():
+            self._counts[key] = self._counts.get(key, 0) + int(value)
+
+    def set_attr(self, name: str, value: Any) -> None:
+        if isinstance(value, dict | list):
+            value = json.dumps(value, default=str)
+        self._h5.attrs[name] = value
+
+    # -- publishing -----------------------------------------------------------------------------
+    def commit(self) -> Path:
+        if not self._has_poses:
+            raise ValueError("a recording needs poses before commit")
+        t_rel_offset = self._t_offset if self._t_offset is not None else 0
+        self._h5.create_dataset("t_offset", data=np.int64(t_rel_offset))
+        self._h5.create_dataset("ms_to_idx", data=self._ms.finish())
+        self._h5.attrs["counts"] = json.dumps(self._counts, sort_keys=True)
+        self._h5.close()
+        self._closed = True
+        os.replace(self._tmp, self.path)
+        return self.path
+
+    def abort(self) -> None:
+        if not self._closed:
+            self._h5.close()
+            self._closed = True
+        self._tmp.unlink(missing_ok=True)
+
+    def __enter__(self) -> RecordingWriter:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        if not self._closed:
+            self.abort()
+
+
+class Recording:
+    """Read access to a recording file; opens lazily-sliced datasets, never loads everything."""
+
+    REQUIRED = ("events/x", "events/y", "events/t", "events/p", "t_offset", "ms_to_idx", "poses/t",
+                "poses/easting", "poses/northing")
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+        if not self.path.exists():
+            raise EvprepError("no such file", path=self.path)
+        try:
+            self._h5 = h5py.File(self.path, "r")
+        except OSError as err:
+            raise FormatError("not an HDF5 file (or damaged)", path=self.path) from err
+        try:
+            self._check_layout()
+        except Exception:
+            self._h5.close()
+            raise
+        self.t_offset = int(self._h5["t_offset"][()])
+        self._ms_to_idx: np.ndarray | None = None
+
+    def _check_layout(self) -> None:
+        fmt = self._h5.attrs.get("format")
+        if fmt != FORMAT_NAME:
+            raise FormatError(f"not an evprep recording (attribute format is {fmt!r})", path=self.path)
+        version = int(self._h5.attrs.get("format_version", -1))
+        if version > FORMAT_VERSION:
+            raise FormatError(
+                f"recording format version {version} is newer than this evprep ({FORMAT_VERSION}); upgrade evprep",
+                path=self.path,
+            )
+        missing = [name for name in self.REQUIRED if name not in self._h5]
+        if missing:
+            raise FormatError(f"missing datasets {', '.join(missing)}", path=self.path)
+
+    # -- metadata ---------------------------------------------------------------------------------
+    @property
+    def attrs(self) -> dict[str, Any]:
+        return dict(self._h5.attrs)
+
+    @property
+    def name(self) -> str:
+        return self.path.stem
+
+    @property
+    def sensor_size(self) -> tuple[int, int]:
+        return int(self._h5.attrs["sensor_width"]), int(self._h5.attrs["sensor_height"])
+
+    @property
+    def crs(self) -> str:
+        return str(self._h5.attrs.get("crs", LOCAL_CRS))
+
+    @property
+    def source_format(self) -> str:
+        return str(self._h5.attrs.get("source_format", "unknown"))
+
+    @property
+    def counts(self) -> dict[str, int]:
+        return json.loads(self._h5.attrs.get("counts", "{}"))
+
+    @property
+    def n_events(self) -> int:
+        return int(self._h5["events/t"].shape[0])
+
+    @property
+    def n_frames(self) -> int:
+        return int(self._h5["frames/t"].shape[0]) if "frames" in self._h5 else 0
+
+    @property
+    def ms_to_idx(self) -> np.ndarray:
+        if self._ms_to_idx is None:
+            self._ms_to_idx = self._h5["ms_to_idx"][:]
+        return self._ms_to_idx
+
+    def time_range(self) -> tuple[int, int]:
+        """Absolute µs of the first and the last event (equal offsets when there are no events)."""
+        n = self.n_events
+        if n == 0:
+            return self.t_offset, self.t_offset
+        t = self._h5["events/t"]
+        return self.t_offset + int(t[0]), self.t_offset + int(t[n - 1])
+
+    # -- events -----------------------------------------------------------------------------------
+    def _read(self, lo: int, hi: int) -> EventChunk:
+        ev = self._h5["events"]
+        return EventChunk(ev["x"][lo:hi], ev["y"][lo:hi], ev["t"][lo:hi] + self.t_offset, ev["p"][lo:hi])
+
+    def index_range(self, t_start: int, t_end: int) -> tuple[int, int]:
+        """Event indices [lo, hi) of events with absolute ``t_start <= t < t_end`` (via ms_to_idx)."""
+        ms = self.ms_to_idx
+        n_ms = len(ms)
+        rel0, rel1 = t_start - self.t_offset, t_end - self.t_offset
+        if rel1 <= 0 or rel0 > (n_ms - 1) * 1000 or rel1 <= rel0:
+            return 0, 0
+        ms0 = min(max(rel0 // 1000, 0), n_ms - 1)
+        ms1 = min(max(-(-rel1 // 1000), 0), n_ms - 1)
+        lo_guess, hi_guess = int(ms[ms0]), int(ms[ms1])
+        t = self._h5["events/t"][lo_guess:hi_guess]
+        lo = lo_guess + int(np.searchsorted(t, rel0, side="left"))
+        hi = lo_guess + int(np.searchsorted(t, rel1, side="left"))
+        return lo, hi
+
+    def events_between(self, t_start: int, t_end: int) -> EventChunk:
+        """Events with absolute ``t_start <= t < t_end``."""
+        lo, hi = self.index_range(t_start, t_end)
+        return self._read(lo, hi)
+
+    def events_at(self, lo: int, hi: int) -> EventChunk:
+        return self._read(max(lo, 0), min(hi, self.n_events))
+
+    def iter_events(self, chunk: int = 1_000_000) -> Iterator[EventChunk]:
+        for lo in range(0, self.n_events, chunk):
+            yield self._read(lo, min(lo + chunk, self.n_events))
+
+    # -- poses and frames -------------------------------------------------------------------------
+    def poses(self) -> PoseTrack:
+        grp = self._h5["poses"]
+        n = grp["t"].shape[0]
+
+        def get(name: str) -> np.ndarray:
+            return grp[name][:] if name in grp else np.full(n, np.nan)
+
+        return PoseTrack(
+            t=grp["t"][:], easting=grp["easting"][:], northing=grp["northing"][:], lat=get("lat"),
+            lon=get("lon"), alt=get("alt"), crs=self.crs,
+        )
+
+    def frame_times(self) -> np.ndarray:
+        return self._h5["frames/t"][:] if "frames" in self._h5 else np.empty(0, np.int64)
+
+    def frame(self, index: int) -> np.ndarray:
+        return self._h5["frames/image"][index]
+
+    def iter_frames(self, batch: int = 64) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """Yields (t, images) batches."""
+        for lo in range(0, self.n_frames, batch):
+            hi = min(lo + batch, self.n_frames)
+            yield self._h5["frames/t"][lo:hi], self._h5["frames/image"][lo:hi]
+
+    # -- lifecycle --------------------------------------------------------------------------------
+    def close(self) -> None:
+        self._h5.close()
+
+    def __enter__(self) -> Recording:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def open_recording(path: str | os.PathLike[str]) -> Recording:
+    return Recording(path)

@@ -1,0 +1,332 @@
+"""MVSEC (Zhu et al. 2018): ROS1 bags and the HDF5 conversions (specs/formats.md §1).
+
+* data bag: events ``/davis/<camera>/events`` (``dvs_msgs/EventArray``), frames
+  ``/davis/<camera>/image_raw`` (``sensor_msgs/Image``, mono8, 260×346);
+* gt bag: ``/gps/fix`` (``sensor_msgs/NavSatFix``) when present, else ``/davis/left/pose``
+  (``geometry_msgs/PoseStamped``, Cartographer, local metric frame → ``crs = local``);
+* HDF5: ``davis/<camera>/events`` (N×4 float64 [x, y, t_s, p±1]), ``image_raw`` + ``image_raw_ts``;
+  gt ``davis/left/pose`` (P×4×4) + ``pose_ts``. MVSEC's HDF5 files carry no GPS.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from evprep.errors import FormatError, SourceError
+from evprep.events import EventChunk
+from evprep.geo import PoseTrack, sort_unique_times, track_from_local, track_from_wgs84
+from evprep.sources.base import Frame
+from evprep.sources.rosbag import (
+    EventArrayStream,
+    available_topics,
+    check_topic_type,
+    deserialize,
+    open_bag,
+    stamp_us,
+    topic_connections,
+)
+from evprep.sources.rosmsgs import IMAGE, NAVSATFIX, POSE_STAMPED
+
+SENSOR_SIZE = (346, 260)  # DAVIS 346B (width, height)
+
+
+@dataclass(frozen=True)
+class MvsecTopics:
+    events: str
+    image: str
+    gps: str = "/gps/fix"
+    pose: str = "/davis/left/pose"
+
+    @classmethod
+    def for_camera(cls, camera: str, **overrides: str | None) -> MvsecTopics:
+        base = cls(events=f"/davis/{camera}/events", image=f"/davis/{camera}/image_raw")
+        given = {k: v for k, v in overrides.items() if v}
+        return cls(**{**base.__dict__, **given})
+
+
+def sniff(path: Path) -> str:
+    """'bag' or 'hdf5' from the file's first bytes; a clear error for anything else."""
+    if not path.exists():
+        raise SourceError("no such file", path=path)
+    if path.is_dir():
+        raise SourceError("is a folder, expected a .bag or .hdf5 file", path=path)
+    with path.open("rb") as fh:
+        head = fh.read(13)
+    if head.startswith(b"#ROSBAG"):
+        return "bag"
+    if head.startswith(b"\x89HDF\r\n\x1a\n"):
+        return "hdf5"
+    raise FormatError(f"not a ROS bag or HDF5 file (starts with {head[:8]!r})", path=path)
+
+
+def open_mvsec(
+    data: Path,
+    gt: Path | None,
+    *,
+    camera: str = "left",
+    events_topic: str | None = None,
+    image_topic: str | None = None,
+    gps_topic: str | None = None,
+    pose_topic: str | None = None,
+) -> MvsecBagSource | MvsecHdf5Source:
+    """Open an MVSEC data file (bag or HDF5) with its gt file; the kind is detected from the bytes."""
+    if camera not in ("left", "right"):
+        raise SourceError(f"camera must be left or right, got {camera!r}")
+    kind = sniff(data)
+    if gt is not None:
+        sniff(gt)
+    topics = MvsecTopics.for_camera(
+        camera, events=events_topic, image=image_topic, gps=gps_topic, pose=pose_topic
+    )
+    if kind == "bag":
+        return MvsecBagSource(data, gt, topics)
+    return MvsecHdf5Source(data, gt, camera)
+
+
+def _valid_fix_mask(status: np.ndarray, lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
+    return (status >= 0) & np.isfinite(lat) & np.isfinite(lon)
+
+
+class MvsecBagSource:
+    """An MVSEC ``<seq>_data.bag`` with its ``<seq>_gt.bag``."""
+
+    name = "mvsec"
+    sensor_size = SENSOR_SIZE
+
+    def __init__(self, data: Path, gt: Path | None, topics: MvsecTopics) -> None:
+        self.data_path = data
+        self.gt_path = gt
+        self.topics = topics
+        self._data = open_bag(data)
+        self._gt = open_bag(gt) if gt is not None else None
+        self._stream = EventArrayStream(data, self._data, topics.events, SENSOR_SIZE)
+        self._counts: dict[str, int] = {}
+        self._position_topic = ""
+
+    # -- events -----------------------------------------------------------------------------------
+    def events(self, chunk: int = 1_000_000) -> Iterator[EventChunk]:
+        return self._stream.chunks(chunk)
+
+    # -- poses ------------------------------------------------------------------------------------
+    def poses(self) -> PoseTrack:
+        """GPS fixes if any bag has the GPS topic, else the Cartographer pose of the gt bag."""
+        bags = [(self.gt_path, self._gt), (self.data_path, self._data)] if self._gt else [
+            (self.data_path, self._data)]
+        for path, bag in bags:
+            conns = topic_connections(bag, self.topics.gps)
+            if conns:
+                check_topic_type(conns, path, self.topics.gps, NAVSATFIX)
+                self._position_topic = self.topics.gps
+                return self._gps_track(path, bag, conns)
+        for path, bag in bags:
+            conns = topic_connections(bag, self.topics.pose)
+            if conns:
+                check_topic_type(conns, path, self.topics.pose, POSE_STAMPED)
+                self._position_topic = self.topics.pose
+                return self._pose_track(bag, conns)
+        where = self.gt_path or self.data_path
+        bag = self._gt or self._data
+        raise SourceError(
+            f"neither {self.topics.gps} nor {self.topics.pose} found; the bag has: {available_topics(bag)}",
+            path=where,
+        )
+
+    def _gps_track(self, path: Path, bag: Any, conns: list[Any]) -> PoseTrack:
+        t, lat, lon, alt, status = [], [], [], [], []
+        for _conn, t_ns, raw in bag.messages(connections=conns):
+            msg = deserialize(raw, NAVSATFIX)
+            t.append(stamp_us(msg.header, t_ns))
+            lat.append(msg.latitude)
+            lon.append(msg.longitude)
+            alt.append(msg.altitude)
+            status.append(msg.status.status)
+        lat_a, lon_a = np.array(lat, float), np.array(lon, float)
+        valid = _valid_fix_mask(np.array(status), lat_a, lon_a)
+        self._counts["gps_fixes_invalid"] = int((~valid).sum())
+        if valid.sum() < 2:
+            raise SourceError(
+                f"{self.topics.gps}: only {int(valid.sum())} of {len(valid)} fixes are valid (status >= 0, finite)",
+                path=path,
+            )
+        track = track_from_wgs84(
+            np.array(t, np.int64)[valid], lat_a[valid], lon_a[valid], np.array(alt, float)[valid]
+        )
+        track, dup = sort_unique_times(track)
+        self._counts["gps_fixes_duplicate_time"] = dup
+        return track
+
+    def _pose_track(self, bag: Any, conns: list[Any]) -> PoseTrack:
+        t, x, y, z = [], [], [], []
+        for _conn, t_ns, raw in bag.messages(connections=conns):
+            msg = deserialize(raw, POSE_STAMPED)
+            p = msg.pose.position
+            if not (math.isfinite(p.x) and math.isfinite(p.y)):
+                self._counts["poses_invalid"] = self._counts.get("poses_invalid", 0) + 1
+                continue
+            t.append(stamp_us(msg.header, t_ns))
+            x.append(p.x)
+            y.append(p.y)
+            z.append(p.z)
+        track, dup = sort_unique_times(track_from_local(np.array(t, np.int64), np.array(x), np.array(y),
+                                                        np.array(z)))
+        self._counts["poses_duplicate_time"] = dup
+        return track
+
+    # -- frames -----------------------------------------------------------------------------------
+    def frames(self) -> Iterator[Frame]:
+        conns = topic_connections(self._data, self.topics.image)
+        if not conns:
+            self._counts["frames_topic_missing"] = 1
+            return
+        check_topic_type(conns, self.data_path, self.topics.image, IMAGE)
+        width, height = SENSOR_SIZE
+        skipped = 0
+        for _conn, t_ns, raw in self._data.messages(connections=conns):
+            msg = deserialize(raw, IMAGE)
+            image = _image_to_grey(msg)
+            if image is None or image.shape != (height, width):
+                skipped += 1
+                continue
+            yield Frame(stamp_us(msg.header, t_ns), image)
+        self._counts["frames_skipped"] = skipped
+
+    # -- provenance -------------------------------------------------------------------------------
+    def counts(self) -> dict[str, int]:
+        return {**self._counts, **self._stream.counts()}
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "format": "mvsec-bag",
+            "data": self.data_path.name,
+            "gt": self.gt_path.name if self.gt_path else None,
+            "events_topic": self.topics.events,
+            "image_topic": self.topics.image,
+            "position_topic": self._position_topic,
+            "event_messages": self._stream.messages,
+        }
+
+    def close(self) -> None:
+        self._data.close()
+        if self._gt is not None:
+            self._gt.close()
+
+
+def _image_to_grey(msg: Any) -> np.ndarray | None:
+    data = np.asarray(msg.data, dtype=np.uint8)
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    if len(data) < h * step:
+        return None
+    enc = str(msg.encoding).lower()
+    rows = data[: h * step].reshape(h, step)
+    if enc in ("mono8", "8uc1"):
+        return rows[:, :w].copy()
+    if enc in ("bgr8", "rgb8"):
+        import cv2
+
+        rgb = rows[:, : 3 * w].reshape(h, w, 3)
+        return cv2.cvtColor(rgb, cv2.COLOR_BGR2GRAY if enc == "bgr8" else cv2.COLOR_RGB2GRAY)
+    return None
+
+
+class MvsecHdf5Source:
+    """An MVSEC ``<seq>_data.hdf5`` with its ``<seq>_gt.hdf5`` (local Cartographer poses; no GPS)."""
+
+    name = "mvsec"
+    sensor_size = SENSOR_SIZE
+
+    def __init__(self, data: Path, gt: Path | None, camera: str) -> None:
+        self.data_path = data
+        self.gt_path = gt
+        self.camera = camera
+        self._counts: dict[str, int] = {}
+        self._h5 = _open_h5(data)
+        self._events_key = f"davis/{camera}/events"
+        if self._events_key not in self._h5:
+            found = _list_datasets(self._h5)
+            raise SourceError(f"no dataset {self._events_key}; the file has: {found}", path=data)
+        ds = self._h5[self._events_key]
+        if ds.ndim != 2 or ds.shape[1] != 4:
+            raise FormatError(f"{self._events_key} has shape {ds.shape}, expected (N, 4) [x, y, t, p]", path=data)
+
+    def events(self, chunk: int = 1_000_000) -> Iterator[EventChunk]:
+        ds = self._h5[self._events_key]
+        width, height = SENSOR_SIZE
+        bad = 0
+        for lo in range(0, ds.shape[0], chunk):
+            block = ds[lo : lo + chunk]
+            x, y, t_s, p = block[:, 0], block[:, 1], block[:, 2], block[:, 3]
+            ok = (x >= 0) & (x < width) & (y >= 0) & (y < height) & np.isfinite(t_s)
+            if not ok.all():
+                bad += int((~ok).sum())
+                x, y, t_s, p = x[ok], y[ok], t_s[ok], p[ok]
+            yield EventChunk.from_arrays(x, y, np.rint(t_s * 1e6), p > 0)
+        self._counts["events_out_of_bounds"] = bad
+
+    def poses(self) -> PoseTrack:
+        if self.gt_path is None:
+            raise SourceError("MVSEC HDF5 files carry no GPS; give the matching _gt.hdf5 with --gt",
+                              path=self.data_path)
+        with _open_h5(self.gt_path) as gt:
+            key = "davis/left/pose"
+            if key not in gt or f"{key}_ts" not in gt:
+                raise SourceError(
+                    f"neither GPS nor {key} + {key}_ts found; the file has: {_list_datasets(gt)}",
+                    path=self.gt_path,
+                )
+            pose = gt[key][:]
+            ts = gt[f"{key}_ts"][:]
+        if pose.ndim != 3 or pose.shape[1:] != (4, 4) or len(ts) != len(pose):
+            raise FormatError(f"{key} has shape {pose.shape}, expected (P, 4, 4) with P = len({key}_ts)",
+                              path=self.gt_path)
+        finite = np.isfinite(pose[:, :3, 3]).all(axis=1) & np.isfinite(ts)
+        self._counts["poses_invalid"] = int((~finite).sum())
+        track = track_from_local(np.rint(ts[finite] * 1e6), pose[finite, 0, 3], pose[finite, 1, 3],
+                                 pose[finite, 2, 3])
+        track, dup = sort_unique_times(track)
+        self._counts["poses_duplicate_time"] = dup
+        return track
+
+    def frames(self) -> Iterator[Frame]:
+        key = f"davis/{self.camera}/image_raw"
+        if key not in self._h5 or f"{key}_ts" not in self._h5:
+            self._counts["frames_topic_missing"] = 1
+            return
+        images, ts = self._h5[key], self._h5[f"{key}_ts"][:]
+        for i in range(min(len(ts), images.shape[0])):
+            yield Frame(int(round(ts[i] * 1e6)), images[i])
+
+    def counts(self) -> dict[str, int]:
+        return dict(self._counts)
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "format": "mvsec-hdf5",
+            "data": self.data_path.name,
+            "gt": self.gt_path.name if self.gt_path else None,
+            "events_dataset": self._events_key,
+            "position_dataset": "davis/left/pose",
+        }
+
+    def close(self) -> None:
+        self._h5.close()
+
+
+def _open_h5(path: Path) -> h5py.File:
+    try:
+        return h5py.File(path, "r")
+    except OSError as err:
+        raise FormatError("not a readable HDF5 file (damaged or truncated)", path=path) from err
+
+
+def _list_datasets(h5: h5py.File, limit: int = 12) -> str:
+    names: list[str] = []
+    h5.visititems(lambda name, obj: names.append(name) if isinstance(obj, h5py.Dataset) else None)
+    shown = ", ".join(names[:limit])
+    return (shown + f", … ({len(names)} in all)") if len(names) > limit else (shown or "no datasets")

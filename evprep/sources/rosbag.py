@@ -1,0 +1,168 @@
+"""ROS1 bag access shared by the MVSEC and Brisbane readers: opening, topic lookup, fast EventArray decode.
+
+``dvs_msgs/EventArray`` messages are decoded straight from their raw bytes with numpy (13 packed bytes
+per event after a small header) instead of rosbags' generic deserialiser, which builds one Python
+object per event. ``tests/evprep/sources/test_mvsec.py`` proves both give the same events.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from evprep.errors import FormatError, SourceError
+from evprep.events import EventChunk
+from evprep.sources.rosmsgs import EVENT_ARRAY, EVENT_ARRAY_MD5, ros1_name, typestore
+
+#: One packed dvs_msgs/Event: u16 x, u16 y, u32 ts.secs, u32 ts.nsecs, u8 polarity.
+RAW_EVENT_DTYPE = np.dtype([("x", "<u2"), ("y", "<u2"), ("s", "<u4"), ("ns", "<u4"), ("p", "u1")])
+assert RAW_EVENT_DTYPE.itemsize == 13
+
+
+def open_bag(path: Path) -> Any:
+    """Open a ROS1 bag with rosbags, turning its errors into one-line :class:`SourceError` messages."""
+    from rosbags.rosbag1 import Reader, ReaderError
+
+    reader = Reader(path)
+    try:
+        reader.open()
+    except ReaderError as err:
+        reason = str(err).rstrip(".")
+        if "magic" in reason.lower() or "empty" in reason.lower():
+            raise FormatError("not a ROS1 bag (no '#ROSBAG V2.0' header)", path=path) from err
+        raise FormatError(
+            f"damaged or truncated ROS bag ({reason}); an interrupted recording can be repaired with "
+            "'rosbag reindex'",
+            path=path,
+        ) from err
+    return reader
+
+
+def topic_connections(reader: Any, topic: str) -> list[Any]:
+    return [c for c in reader.connections if c.topic == topic]
+
+
+def available_topics(reader: Any) -> str:
+    topics = sorted({f"{c.topic} ({ros1_name(c.msgtype)})" for c in reader.connections})
+    return ", ".join(topics) if topics else "none"
+
+
+def require_topic(reader: Any, path: Path, topic: str, msgtype: str, md5: str | None = None) -> list[Any]:
+    """The connections of ``topic``, checked for type (and md5, where the layout depends on it)."""
+    conns = topic_connections(reader, topic)
+    if not conns:
+        raise SourceError(f"no topic {topic}; the bag has: {available_topics(reader)}", path=path)
+    check_topic_type(conns, path, topic, msgtype, md5)
+    return conns
+
+
+def check_topic_type(conns: list[Any], path: Path, topic: str, msgtype: str, md5: str | None = None) -> None:
+    for conn in conns:
+        if conn.msgtype != msgtype:
+            raise FormatError(
+                f"topic {topic} has type {ros1_name(conn.msgtype)}, expected {ros1_name(msgtype)}", path=path
+            )
+        if md5 is not None and conn.digest != md5:
+            raise FormatError(
+                f"topic {topic}: {ros1_name(msgtype)} definition has md5 {conn.digest}, expected {md5} "
+                "(an older dvs_msgs layout is not supported)",
+                path=path,
+            )
+
+
+def ros_header_end(raw: bytes | memoryview) -> tuple[int, int, int]:
+    """Offset just past a std_msgs/Header (seq, stamp, frame_id) and its stamp (secs, nsecs)."""
+    _seq, secs, nsecs, frame_len = struct.unpack_from("<IIII", raw, 0)
+    return 16 + frame_len, secs, nsecs
+
+
+def decode_event_array(raw: bytes | memoryview) -> np.ndarray:
+    """The packed events of one raw EventArray message (a zero-copy structured view).
+
+    Raises ValueError when the byte count disagrees with the declared number of events.
+    """
+    off, _, _ = ros_header_end(raw)
+    _height, _width, n = struct.unpack_from("<III", raw, off)
+    off += 12
+    expected = off + 13 * n
+    if len(raw) != expected:
+        raise ValueError(f"declares {n} events ({expected} bytes) but has {len(raw)} bytes")
+    return np.frombuffer(raw, dtype=RAW_EVENT_DTYPE, count=n, offset=off)
+
+
+def packed_to_chunk(packed: np.ndarray) -> EventChunk:
+    """Packed dvs_msgs events → an :class:`EventChunk` with µs times (nanoseconds floored)."""
+    t = packed["s"].astype(np.int64) * 1_000_000 + (packed["ns"] // 1000).astype(np.int64)
+    return EventChunk(packed["x"].copy(), packed["y"].copy(), t, (packed["p"] != 0).astype(np.uint8))
+
+
+class EventArrayStream:
+    """Streams the events of one ``dvs_msgs/EventArray`` topic in bounded chunks, counting damage.
+
+    Damaged messages (byte count disagreeing with the declared event count) are skipped and counted;
+    events outside the sensor are dropped and counted.
+    """
+
+    def __init__(self, path: Path, reader: Any, topic: str, sensor_size: tuple[int, int]) -> None:
+        self.path = path
+        self.reader = reader
+        self.topic = topic
+        self.sensor_size = sensor_size
+        self.conns = require_topic(reader, path, topic, EVENT_ARRAY, EVENT_ARRAY_MD5)
+        self.messages = 0
+        self.messages_damaged = 0
+        self.events_out_of_bounds = 0
+
+    def __iter__(self) -> Iterator[EventChunk]:
+        return self.chunks()
+
+    def chunks(self, chunk: int = 1_000_000) -> Iterator[EventChunk]:
+        pending: list[np.ndarray] = []
+        pending_n = 0
+        for _conn, _t_ns, raw in self.reader.messages(connections=self.conns):
+            self.messages += 1
+            try:
+                packed = decode_event_array(raw)
+            except (ValueError, struct.error):
+                self.messages_damaged += 1
+                continue
+            if len(packed):
+                pending.append(packed)
+                pending_n += len(packed)
+            if pending_n >= chunk:
+                yield self._flush(pending)
+                pending, pending_n = [], 0
+        if pending:
+            yield self._flush(pending)
+
+    def _flush(self, pending: list[np.ndarray]) -> EventChunk:
+        packed = pending[0] if len(pending) == 1 else np.concatenate(pending)
+        out = packed_to_chunk(packed)
+        width, height = self.sensor_size
+        inside = (out.x < width) & (out.y < height)
+        if not inside.all():
+            self.events_out_of_bounds += int(len(out) - inside.sum())
+            out = out[inside]
+        return out
+
+    def counts(self) -> dict[str, int]:
+        return {
+            "event_messages_damaged": self.messages_damaged,
+            "events_out_of_bounds": self.events_out_of_bounds,
+        }
+
+
+def deserialize(raw: bytes | memoryview, msgtype: str) -> Any:
+    return typestore().deserialize_ros1(raw, msgtype)
+
+
+def stamp_us(header: Any, record_ns: int) -> int:
+    """A message's header stamp in µs, or the bag record time when the stamp is unset."""
+    stamp = header.stamp
+    if stamp.sec == 0 and stamp.nanosec == 0:
+        return record_ns // 1000
+    return int(stamp.sec) * 1_000_000 + int(stamp.nanosec) // 1000

@@ -1,0 +1,3 @@
+from evvpr.cli import main
+
+main(prog_name="evvpr")
