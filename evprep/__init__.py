@@ -6,10 +6,10 @@ imports torch, so it installs and runs on machines that only convert data.
 
 __version__ = "0.1.0"
 
-from evprep.errors import ConfigError, EvprepError, FormatError, ShardError, SourceError, SplitError  # noqa: E402
-from evprep.events import EventChunk  # noqa: E402
-from evprep.geo import PoseTrack  # noqa: E402
-from evprep.recording import Recording, RecordingWriter  # noqa: E402
+from evprep.errors import ConfigError, EvprepError, FormatError, ShardError, SourceError, SplitError
+from evprep.events import EventChunk
+from evprep.geo import PoseTrack
+from evprep.recording import Recording, RecordingWriter
 
 __all__ = [
     "ConfigError",

@@ -96,5 +96,11 @@ def synth(output: Path, preset: str, seed: int) -> None:
         click.echo(f"wrote {data} and {gt.name}")
 
 
+# -- commands from the other parts of the toolkit ---------------------------------------------------
+# Each area keeps its commands in its own module and registers them here, one line each.
+# (BEGIN command registrations)
+# (END command registrations)
+
+
 if __name__ == "__main__":
     main()

@@ -29,7 +29,7 @@ from types import TracebackType
 from typing import Any
 
 import h5py
-import hdf5plugin  # noqa: F401  (registers the Blosc filters for reading compressed recordings)
+import hdf5plugin
 import numpy as np
 
 from evprep import __version__
