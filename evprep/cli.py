@@ -99,6 +99,10 @@ def synth(output: Path, preset: str, seed: int) -> None:
 # -- commands from the other parts of the toolkit ---------------------------------------------------
 # Each area keeps its commands in its own module and registers them here, one line each.
 # (BEGIN command registrations)
+from evprep.cli_split import split_cmd; main.add_command(split_cmd)  # noqa: E402, E702, I001
+from evprep.cli_split import stats_cmd; main.add_command(stats_cmd)  # noqa: E402, E702, I001
+from evprep.cli_split import verify_cmd; main.add_command(verify_cmd)  # noqa: E402, E702, I001
+from evprep.cli_split import plot_cmd; main.add_command(plot_cmd)  # noqa: E402, E702, I001
 # (END command registrations)
 
 

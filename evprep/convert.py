@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import datetime as dt
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,6 +18,7 @@ from evprep.recording import DEFAULT_CODEC, RecordingWriter
 from evprep.sources.base import Source
 
 FRAME_BATCH = 32
+HINT_MARGIN_US = 60_000_000
 
 
 @dataclass
@@ -65,6 +67,12 @@ def convert(
     if len(track) < 2:
         raise SourceError("fewer than two valid position fixes; nothing to align the events with",
                           path=source_files[0] if source_files else None)
+    where = source_files[0] if source_files else None
+    hint = getattr(source, "time_range_hint", None)
+    if hint is not None and (span_hint := hint()) is not None:
+        # Refuse before the expensive pass when the source's index already shows the fixes miss the events
+        # (with a margin, since index times are record times rather than event stamps).
+        _check_overlap(track.t, span_hint, where, margin_us=HINT_MARGIN_US)
     guard = MonotonicGuard()
     with RecordingWriter(
         output, sensor_size=source.sensor_size, source_format=source.name, source_files=source_files,
@@ -79,12 +87,7 @@ def convert(
         span = writer.time_range
         if span is None:
             raise SourceError("the recording has no events", path=source_files[0] if source_files else None)
-        if track.t[-1] < span[0] or track.t[0] > span[1]:
-            raise SourceError(
-                f"position fixes ({_fmt_range(track.t[0], track.t[-1])}) do not overlap the events "
-                f"({_fmt_range(*span)}); check the clocks or the --gt file",
-                path=source_files[0] if source_files else None,
-            )
+        _check_overlap(track.t, span, where)
         n_frames = 0
         if frames:
             fbar = tqdm(desc=f"frames {output.name}", unit="frame", disable=not progress, leave=False)
@@ -104,7 +107,9 @@ def convert(
                 fbar.update(len(batch_t))
             fbar.close()
         writer.set_poses(track)
-        counts = {**source.counts(), **guard.counts()}
+        counts = dict(source.counts())
+        for key, value in guard.counts().items():
+            counts[key] = counts.get(key, 0) + value
         writer.add_counts(counts)
         writer.set_attr("source", source.describe())
         for key, value in (extra_attrs or {}).items():
@@ -118,5 +123,17 @@ def convert(
     )
 
 
+def _check_overlap(pose_t: np.ndarray, span: tuple[int, int], where: Path | None, margin_us: int = 0) -> None:
+    if pose_t[-1] + margin_us < span[0] or pose_t[0] - margin_us > span[1]:
+        raise SourceError(
+            f"position fixes ({_fmt_range(pose_t[0], pose_t[-1])}) do not overlap the events "
+            f"({_fmt_range(*span)}); check the clocks or the position file",
+            path=where,
+        )
+
+
 def _fmt_range(t0: int, t1: int) -> str:
-    return f"{int(t0) / 1e6:.3f}–{int(t1) / 1e6:.3f} s"
+    fmt = "%Y-%m-%d %H:%M:%S.%f"
+    a = dt.datetime.fromtimestamp(int(t0) / 1e6, tz=dt.timezone.utc).strftime(fmt)[:-3]
+    b = dt.datetime.fromtimestamp(int(t1) / 1e6, tz=dt.timezone.utc).strftime(fmt)[:-3]
+    return f"{a} to {b} UTC"

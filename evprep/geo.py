@@ -161,7 +161,9 @@ def interpolate_positions(
     seg = np.clip(right - 1, 0, n - 2)
     valid = (t_query >= track.t[0]) & (t_query <= track.t[-1])
     if max_gap_us is not None:
-        valid &= ~gap_mask(track.t, max_gap_us)[seg]
+        # A query exactly at a fix is valid even when the fix borders a gap.
+        at_fix = track.t[np.clip(np.searchsorted(track.t, t_query, side="left"), 0, n - 1)] == t_query
+        valid &= ~gap_mask(track.t, max_gap_us)[seg] | at_fix
     t0 = track.t[seg].astype(np.float64)
     t1 = track.t[seg + 1].astype(np.float64)
     w = np.where(t1 > t0, (t_query - t0) / np.where(t1 > t0, t1 - t0, 1.0), 0.0)

@@ -57,8 +57,11 @@ class Codec:
         if self.name.startswith("gzip-"):
             return {"compression": "gzip", "compression_opts": int(self.name.split("-")[1]), "shuffle": True}
         if self.name.startswith("blosc-"):
+            # Levels and bit-shuffle picked by pipelines/bench/bench_mvsec.py: bit-shuffle packs the
+            # slowly varying x/y/t columns tighter than byte-shuffle and is faster too.
             cname = self.name.split("-", 1)[1]
-            return dict(hdf5plugin.Blosc(cname=cname, clevel=5, shuffle=hdf5plugin.Blosc.SHUFFLE))
+            level = {"lz4": 3, "zstd": 1}[cname]
+            return dict(hdf5plugin.Blosc(cname=cname, clevel=level, shuffle=hdf5plugin.Blosc.BITSHUFFLE))
         raise ValueError(self.name)
 
 
@@ -74,7 +77,7 @@ CODECS: dict[str, Codec] = {
     )
 }
 #: Chosen by pipelines/bench/bench_compression.py (see the README's performance table).
-DEFAULT_CODEC = "blosc-zstd"
+DEFAULT_CODEC = "blosc-lz4"
 
 
 def partial_path(path: Path) -> Path:
@@ -111,6 +114,9 @@ class RecordingWriter:
         self._h5 = h5py.File(self._tmp, "w")
         self._closed = False
         self._n_events = 0
+        self._written = 0
+        self._pending: list[EventChunk] = []
+        self._pending_n = 0
         self._n_frames = 0
         self._t_offset: int | None = None
         self._last_t: int | None = None
@@ -137,7 +143,11 @@ class RecordingWriter:
 
     # -- events ---------------------------------------------------------------------------------
     def add_events(self, chunk: EventChunk) -> None:
-        """Append a time-ordered chunk; its first event must not be older than the last one written."""
+        """Append a time-ordered chunk; its first event must not be older than the last one written.
+
+        Events are buffered and written in whole HDF5 chunks: appending small pieces to a compressed,
+        chunked dataset would decompress and recompress the partly filled chunk on every append.
+        """
         n = len(chunk)
         if n == 0:
             return
@@ -146,15 +156,29 @@ class RecordingWriter:
         if self._last_t is not None and int(chunk.t[0]) < self._last_t:
             raise ValueError("event chunks must be appended in time order (use MonotonicGuard)")
         t_rel = chunk.t - self._t_offset
-        ev = self._h5["events"]
-        start = self._n_events
-        for name, arr in (("x", chunk.x), ("y", chunk.y), ("t", t_rel), ("p", chunk.p)):
-            ds = ev[name]
-            ds.resize((start + n,))
-            ds[start:] = arr
         self._ms.add(t_rel)
+        self._pending.append(EventChunk(chunk.x, chunk.y, t_rel, chunk.p))
+        self._pending_n += n
         self._n_events += n
         self._last_t = int(chunk.t[-1])
+        if self._pending_n >= EVENT_CHUNK_ELEMENTS:
+            self._flush_events(final=False)
+
+    def _flush_events(self, final: bool) -> None:
+        if not self._pending_n:
+            return
+        block = EventChunk.concatenate(self._pending)
+        take = len(block) if final else (len(block) // EVENT_CHUNK_ELEMENTS) * EVENT_CHUNK_ELEMENTS
+        ev = self._h5["events"]
+        start = self._written
+        for name in ("x", "y", "t", "p"):
+            ds = ev[name]
+            ds.resize((start + take,))
+            ds[start:] = getattr(block, name)[:take]
+        self._written += take
+        rest = block[take:]
+        self._pending = [rest] if len(rest) else []
+        self._pending_n = len(rest)
 
     @property
     def n_events(self) -> int:
@@ -216,6 +240,7 @@ class RecordingWriter:
     def commit(self) -> Path:
         if not self._has_poses:
             raise ValueError("a recording needs poses before commit")
+        self._flush_events(final=True)
         t_rel_offset = self._t_offset if self._t_offset is not None else 0
         self._h5.create_dataset("t_offset", data=np.int64(t_rel_offset))
         self._h5.create_dataset("ms_to_idx", data=self._ms.finish())

@@ -114,6 +114,10 @@ class MvsecBagSource:
     def events(self, chunk: int = 1_000_000) -> Iterator[EventChunk]:
         return self._stream.chunks(chunk)
 
+    def time_range_hint(self) -> tuple[int, int] | None:
+        """Record times (µs) of the first and last event message, from the bag index (no data read)."""
+        return self._stream.record_time_range()
+
     # -- poses ------------------------------------------------------------------------------------
     def poses(self) -> PoseTrack:
         """GPS fixes if any bag has the GPS topic, else the Cartographer pose of the gt bag."""

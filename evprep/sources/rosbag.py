@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from evprep.errors import FormatError, SourceError
-from evprep.events import EventChunk
+from evprep.events import EventChunk, MonotonicGuard
 from evprep.sources.rosmsgs import EVENT_ARRAY, EVENT_ARRAY_MD5, ros1_name, typestore
 
 #: One packed dvs_msgs/Event: u16 x, u16 y, u32 ts.secs, u32 ts.nsecs, u8 polarity.
@@ -34,12 +34,25 @@ def open_bag(path: Path) -> Any:
         reason = str(err).rstrip(".")
         if "magic" in reason.lower() or "empty" in reason.lower():
             raise FormatError("not a ROS1 bag (no '#ROSBAG V2.0' header)", path=path) from err
-        raise FormatError(
-            f"damaged or truncated ROS bag ({reason}); an interrupted recording can be repaired with "
-            "'rosbag reindex'",
-            path=path,
-        ) from err
+        raise FormatError(f"{_damage_reason(path, reason)}; an interrupted recording can be repaired with "
+                          "'rosbag reindex'", path=path) from err
     return reader
+
+
+def _damage_reason(path: Path, rosbags_reason: str) -> str:
+    """Explain an unreadable bag in terms of its own header (where the index should be, where the file ends)."""
+    size = path.stat().st_size
+    with path.open("rb") as fh:
+        head = fh.read(4096 + 13)
+    key = head.find(b"index_pos=")
+    if key >= 0 and key + 18 <= len(head):
+        index_pos = struct.unpack_from("<Q", head, key + 10)[0]
+        if index_pos == 0:
+            return "ROS bag is not indexed (recording was interrupted)"
+        if index_pos >= size:
+            return f"truncated ROS bag: the header puts the index at byte {index_pos:,} but the file ends at byte {size:,}"
+        return f"damaged ROS bag: the index at byte {index_pos:,} cannot be read ({rosbags_reason})"
+    return f"damaged ROS bag: no readable bag header ({rosbags_reason})"
 
 
 def topic_connections(reader: Any, topic: str) -> list[Any]:
@@ -94,17 +107,34 @@ def decode_event_array(raw: bytes | memoryview) -> np.ndarray:
     return np.frombuffer(raw, dtype=RAW_EVENT_DTYPE, count=n, offset=off)
 
 
-def packed_to_chunk(packed: np.ndarray) -> EventChunk:
-    """Packed dvs_msgs events → an :class:`EventChunk` with µs times (nanoseconds floored)."""
-    t = packed["s"].astype(np.int64) * 1_000_000 + (packed["ns"] // 1000).astype(np.int64)
-    return EventChunk(packed["x"].copy(), packed["y"].copy(), t, (packed["p"] != 0).astype(np.uint8))
+def packed_to_chunk(packed: np.ndarray | list[np.ndarray]) -> EventChunk:
+    """Packed dvs_msgs events (one array or a list of them) → an :class:`EventChunk`, µs times (ns floored).
+
+    Each field is gathered straight from the packed messages: concatenating the 13-byte records first
+    and splitting them afterwards costs an extra pass over the data (about 3× slower, measured).
+    """
+    parts = packed if isinstance(packed, list) else [packed]
+
+    def field(name: str) -> np.ndarray:
+        return np.concatenate([m[name] for m in parts]) if len(parts) > 1 else parts[0][name].copy()
+
+    t = field("s").astype(np.int64)
+    t *= 1_000_000
+    t += field("ns") // np.uint32(1000)
+    p = field("p")
+    if p.max(initial=0) > 1:  # ROS bools are 0/1 on the wire; be lenient with other non-zero bytes
+        p = (p != 0).astype(np.uint8)
+    return EventChunk(field("x"), field("y"), t, p)
 
 
 class EventArrayStream:
     """Streams the events of one ``dvs_msgs/EventArray`` topic in bounded chunks, counting damage.
 
     Damaged messages (byte count disagreeing with the declared event count) are skipped and counted;
-    events outside the sensor are dropped and counted.
+    events outside the sensor are dropped and counted. Time order is enforced per message with
+    :class:`~evprep.events.MonotonicGuard` (a message's own events are sorted; events older than the
+    newest event already emitted are dropped), checked on whole batches so the common, ordered case
+    costs one pass.
     """
 
     def __init__(self, path: Path, reader: Any, topic: str, sensor_size: tuple[int, int]) -> None:
@@ -116,6 +146,7 @@ class EventArrayStream:
         self.messages = 0
         self.messages_damaged = 0
         self.events_out_of_bounds = 0
+        self.guard = MonotonicGuard()
 
     def __iter__(self) -> Iterator[EventChunk]:
         return self.chunks()
@@ -140,19 +171,37 @@ class EventArrayStream:
             yield self._flush(pending)
 
     def _flush(self, pending: list[np.ndarray]) -> EventChunk:
-        packed = pending[0] if len(pending) == 1 else np.concatenate(pending)
-        out = packed_to_chunk(packed)
+        out = self._ordered(packed_to_chunk(pending), [len(m) for m in pending])
         width, height = self.sensor_size
+        if out.x.max(initial=0) < width and out.y.max(initial=0) < height:
+            return out
         inside = (out.x < width) & (out.y < height)
         if not inside.all():
             self.events_out_of_bounds += int(len(out) - inside.sum())
             out = out[inside]
         return out
 
+    def record_time_range(self) -> tuple[int, int] | None:
+        entries = [self.reader.indexes[c.id] for c in self.conns if self.reader.indexes.get(c.id)]
+        if not entries:
+            return None
+        return min(e[0].time for e in entries) // 1000, max(e[-1].time for e in entries) // 1000
+
+    def _ordered(self, chunk: EventChunk, message_sizes: list[int]) -> EventChunk:
+        last = self.guard.last_t
+        if chunk.is_time_ordered() and (last is None or chunk.t[0] >= last):
+            self.guard.chunks_seen += len(message_sizes)
+            if len(chunk):
+                self.guard.last_t = int(chunk.t[-1])
+            return chunk
+        bounds = np.cumsum([0, *message_sizes])
+        return EventChunk.concatenate([self.guard.apply(chunk[lo:hi]) for lo, hi in zip(bounds[:-1], bounds[1:])])
+
     def counts(self) -> dict[str, int]:
         return {
             "event_messages_damaged": self.messages_damaged,
             "events_out_of_bounds": self.events_out_of_bounds,
+            **self.guard.counts(),
         }
 
 

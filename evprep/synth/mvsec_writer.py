@@ -116,9 +116,13 @@ def write_mvsec_data_bag(
     frames: Iterable[tuple[int, np.ndarray]] = (),
     *,
     camera: str = "left",
-    message_us: int = 1000,
+    message_us: int = 33_333,
 ) -> Path:
-    """A ``<seq>_data.bag``: EventArray messages (one per ``message_us``) and mono8 frames."""
+    """A ``<seq>_data.bag``: EventArray messages (one per ``message_us``) and mono8 frames.
+
+    The default of 30 messages per second is the DAVIS ROS driver's default streaming rate (an
+    assumption about MVSEC's bags: the dataset pages do not state the rate).
+    """
     from rosbags.rosbag1 import Writer
 
     ts = typestore()

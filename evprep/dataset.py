@@ -1,0 +1,334 @@
+"""``evprep split`` as a library call: recordings → bins → split → shards + stats.csv + manifest.json.
+
+Everything that can be refused is refused before any output is written: the recording list, each file,
+poses, the CRSs, sensor sizes, the query rule and the output folder. Then every recording is binned,
+the split is computed on all bins at once (one shared plane), the shards are written (train first, then
+test; inside a split by recording name, then time) and finally the manifest, atomically.
+
+Bins get ids 0..n-1 in that canonical order, so ``ShardSet(DIR).bins`` has ``id == index``.
+"""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from evprep import __version__
+from evprep.binning import DROP_REASONS, RecordingBins, bin_recording
+from evprep.errors import ConfigError, EvprepError, SplitError
+from evprep.events import EventChunk
+from evprep.geo import LOCAL_CRS, PoseTrack, path_length, project_wgs84
+from evprep.recording import Recording
+from evprep.shards import (
+    FORMAT_VERSION,
+    MANIFEST_FORMAT,
+    MANIFEST_NAME,
+    SPLITS,
+    ShardInfo,
+    ShardWriter,
+    sha256_file,
+    shard_groups,
+    shard_name,
+    write_manifest,
+)
+from evprep.split import QUERY, REMOVED, TEST, TRAIN, recordings_matching, split_bins
+from evprep.split_config import SplitConfig
+
+OUTPUT_ENTRIES = (MANIFEST_NAME, "stats.csv", "train", "test", "split.png")
+
+
+@dataclass(frozen=True)
+class SplitSummary:
+    directory: Path
+    manifest: dict[str, Any]
+
+    def lines(self) -> list[str]:
+        m = self.manifest
+        c = m["counts"]
+        g = m["guarantee"]
+        return [
+            f"wrote {self.directory} ({len(m['shards'])} shards, {c['bins']:,} bins, {c['events']:,} events)",
+            f"  train  {c['db_train']:,} database + {c['q_train']:,} queries "
+            f"({c['q_train_without_positive']:,} without a positive within {m['thresholds']['lambda_m']:g} m)",
+            f"  test   {c['db_test']:,} database + {c['q_test']:,} queries "
+            f"({c['q_test_without_positive']:,} without a positive within {m['thresholds']['phi_m']:g} m)",
+            f"  buffer {g['buffer_m']:g} m removed {c['buffer_removed']:,} training bins; "
+            f"minimum train-test distance {g['min_train_test_distance_m']:.1f} m",
+            "  dropped " + (", ".join(f"{k} {v:,}" for k, v in c["dropped"].items() if v) or "nothing"),
+        ]
+
+
+# -- checks before any work -------------------------------------------------------------------------
+
+
+def _open_all(paths: Sequence[Path]) -> list[Recording]:
+    if not paths:
+        raise ConfigError("no recordings given: pass one or more recording files (.h5)")
+    recs: list[Recording] = []
+    try:
+        for path in paths:
+            if Path(path).is_dir():
+                raise EvprepError("is a folder, expected a recording file (.h5)", path=path)
+            rec = Recording(path)
+            recs.append(rec)
+            if len(rec.poses()) == 0:
+                raise SplitError("the recording has no poses: bins cannot be placed (convert it with GPS or "
+                                 "pose data)", path=path, where="poses/t")
+        names = [r.name for r in recs]
+        dupes = sorted({n for n in names if names.count(n) > 1})
+        if dupes:
+            raise ConfigError(f"two recordings share the name {dupes[0]!r}: recordings are identified by file stem")
+    except BaseException:
+        for rec in recs:
+            rec.close()
+        raise
+    return sorted(recs, key=lambda r: r.name)
+
+
+def shared_tracks(recs: Sequence[Recording]) -> tuple[str, dict[str, PoseTrack]]:
+    """Every recording's track on one plane: the most common CRS; other UTM zones are re-projected from lat/lon."""
+    tracks = {r.name: r.poses() for r in recs}
+    crss = [t.crs for t in tracks.values()]
+    target = max(sorted(set(crss)), key=crss.count)
+    out: dict[str, PoseTrack] = {}
+    for name, track in tracks.items():
+        if track.crs == target:
+            out[name] = track
+            continue
+        if LOCAL_CRS in (track.crs, target) or np.isnan(track.lat).any():
+            raise SplitError(
+                f"its CRS {track.crs} differs from {target} of the other recordings and cannot be projected "
+                "into it (a local frame has no geographic coordinates)", path=name)
+        e, n = project_wgs84(track.lat, track.lon, target)
+        out[name] = PoseTrack(t=track.t, easting=e, northing=n, lat=track.lat, lon=track.lon, alt=track.alt,
+                              crs=target)
+    return target, out
+
+
+def prepare_output(output: Path, overwrite: bool) -> None:
+    if output.exists() and not output.is_dir():
+        raise EvprepError("exists and is not a folder", path=output)
+    if output.is_dir() and any(output.iterdir()):
+        if not overwrite:
+            raise EvprepError("output folder is not empty (use --overwrite to replace a shard directory)",
+                              path=output)
+        foreign = sorted(p.name for p in output.iterdir() if p.name not in OUTPUT_ENTRIES
+                         and not p.name.endswith(".partial"))
+        if foreign:
+            raise EvprepError(f"--overwrite only replaces shard directories; it holds other files ({foreign[0]})",
+                              path=output)
+
+
+def _clear_output(output: Path) -> None:
+    # The manifest goes first: from here on the folder is not a dataset until the new manifest lands.
+    (output / MANIFEST_NAME).unlink(missing_ok=True)
+    for entry in output.iterdir():
+        if entry.is_dir():
+            shutil.rmtree(entry)
+        else:
+            entry.unlink()
+
+
+# -- the pipeline -----------------------------------------------------------------------------------
+
+
+def _concat(all_bins: list[RecordingBins]) -> pd.DataFrame:
+    parts = []
+    for code, rb in enumerate(all_bins):
+        parts.append(pd.DataFrame({
+            "rec": np.full(len(rb), code, np.int64), "t_start": rb.t_start, "t_end": rb.t_end,
+            "ev_lo": rb.ev_lo, "ev_hi": rb.ev_hi, "easting": rb.easting, "northing": rb.northing, "lat": rb.lat,
+            "lon": rb.lon, "frame_index": rb.frame_index,
+        }))
+    return pd.concat(parts, ignore_index=True)
+
+
+def build_split(
+    recordings: Sequence[Path], output: Path, cfg: SplitConfig, *, overwrite: bool = False, progress: bool = True,
+    codec: str | None = None,
+) -> SplitSummary:
+    """Write a shard directory from recording files; see the module docstring for the order of things."""
+    output = Path(output)
+    recs = _open_all(list(recordings))
+    try:
+        return _build(recs, output, cfg, overwrite=overwrite, progress=progress, codec=codec)
+    finally:
+        for rec in recs:
+            rec.close()
+
+
+def _build(recs: list[Recording], output: Path, cfg: SplitConfig, *, overwrite: bool, progress: bool,
+           codec: str | None) -> SplitSummary:
+    names = [r.name for r in recs]
+    sizes = {r.sensor_size for r in recs}
+    if len(sizes) > 1:
+        raise SplitError(f"recordings have different sensor sizes {sorted(sizes)}; split them separately")
+    sensor_size = sizes.pop()
+    rule = cfg.parsed_queries
+    if rule.kind == "glob":
+        matched = recordings_matching(names, rule.pattern)
+        if not matched:
+            raise ConfigError(f"--queries {rule.pattern!r} matches none of the recordings ({', '.join(names)})")
+        if len(matched) == len(names):
+            raise ConfigError(f"--queries {rule.pattern!r} matches every recording: no database would be left")
+    crs, tracks = shared_tracks(recs)
+    prepare_output(output, overwrite)
+    use_frames = cfg.frames and all(r.n_frames > 0 for r in recs)
+    frames_note = None if use_frames or not cfg.frames else "not every recording has frames"
+
+    all_bins = [bin_recording(r, tracks[r.name], cfg, use_frames=use_frames)
+                for r in tqdm(recs, desc="binning", unit="rec", disable=not progress)]
+    table = _concat(all_bins)
+    result = split_bins(
+        table["easting"].to_numpy(), table["northing"].to_numpy(), table["rec"].to_numpy(), names,
+        cell_m=cfg.cell_m, test_fraction=cfg.test_fraction, buffer_m=cfg.buffer, queries=tuple(rule),
+        lambda_m=cfg.lambda_m, phi_m=cfg.phi_m, seed=cfg.seed,
+    )
+    table["split"] = result.labels
+    table["role"] = result.roles
+    table["has_positive"] = result.has_positive
+    test = table[table["split"] == TEST]
+    if not (test["role"] == QUERY).any() or (test["role"] == QUERY).all():
+        what = "queries" if not (test["role"] == QUERY).any() else "database bins"
+        raise SplitError(f"the test split ({len(test)} bins) has no {what}; use more data, a larger "
+                         "--test-fraction or another --queries rule")
+
+    output.mkdir(parents=True, exist_ok=True)
+    _clear_output(output)
+    kept = table[table["split"] != REMOVED].sort_values(["split", "rec", "t_start"], kind="stable")
+    kept = kept.reset_index(drop=True)
+    kept["id"] = np.arange(len(kept), dtype=np.int64)
+    shards = _write_shards(recs, kept, output, cfg, sensor_size, use_frames, progress, codec)
+
+    from evprep.stats import stats_from_parts, write_stats
+
+    per_rec = _recording_facts(recs, tracks, all_bins, table)
+    manifest = {
+        "format": MANIFEST_FORMAT,
+        "format_version": FORMAT_VERSION,
+        "evprep_version": __version__,
+        "config": cfg.to_dict(),
+        "config_hash": cfg.hash(),
+        "crs": crs,
+        "sensor_size": list(sensor_size),
+        "has_frames": use_frames,
+        "frames_note": frames_note,
+        "time_unit": "us",
+        "thresholds": {"lambda_m": cfg.lambda_m, "delta_m": cfg.delta_m, "phi_m": cfg.phi_m,
+                       "random_negatives": cfg.random_negatives, "hard_negatives": cfg.hard_negatives,
+                       "buffer_m": cfg.buffer},
+        "guarantee": {
+            "statement": "no test bin lies within buffer_m of any training bin",
+            "buffer_m": cfg.buffer,
+            "min_train_test_distance_m": result.min_distance_m,
+            "holds": result.guarantee_holds,
+        },
+        "cells": {"cell_m": cfg.cell_m,
+                  "train": result.cells[~result.cell_is_test].tolist(),
+                  "test": result.cells[result.cell_is_test].tolist()},
+        "recordings": per_rec,
+        "shards": [s.to_dict() for s in shards],
+    }
+    stats = stats_from_parts(manifest, kept.assign(recording=[names[k] for k in kept["rec"]]))
+    manifest["counts"] = _counts(stats, table, len(kept), int(kept["ev_hi"].sub(kept["ev_lo"]).sum()))
+    write_stats(stats, output / "stats.csv")
+    write_manifest(output, manifest)
+    return SplitSummary(output, manifest)
+
+
+def _recording_facts(recs: list[Recording], tracks: dict[str, PoseTrack], all_bins: list[RecordingBins],
+                     table: pd.DataFrame) -> list[dict[str, Any]]:
+    facts = []
+    for code, (rec, rb) in enumerate(zip(recs, all_bins, strict=True)):
+        t0, t1 = rec.time_range()
+        mine = table[table["rec"] == code]
+        facts.append({
+            "name": rec.name,
+            "file": rec.path.name,
+            "sha256": sha256_file(rec.path),
+            "crs": rec.crs,
+            "source_format": rec.source_format,
+            "duration_s": (t1 - t0) / 1e6,
+            "distance_m": path_length(tracks[rec.name]),
+            "events": rec.n_events,
+            "candidate_bins": rb.candidates,
+            "dropped": {k: int(rb.dropped[k]) for k in DROP_REASONS},
+            "buffer_removed": int((mine["split"] == REMOVED).sum()),
+        })
+    return facts
+
+
+def _counts(stats: pd.DataFrame, table: pd.DataFrame, n_bins: int, n_events: int) -> dict[str, Any]:
+    row = stats[stats["recording"] == "all"].iloc[0]
+    keys = ("db_train", "q_train", "db_test", "q_test", "buffer_removed", "q_train_without_positive",
+            "q_test_without_positive")
+    out: dict[str, Any] = {k: int(row[k]) for k in keys}
+    out["bins"] = n_bins
+    out["events"] = n_events
+    out["dropped"] = {k: int(row[f"dropped_{k}"]) for k in DROP_REASONS}
+    return out
+
+
+class EventBlocks:
+    """Sequential block reads of a recording's events: bins come in time order, so one read serves many.
+
+    Reading each bin on its own would decompress a whole HDF5 chunk (256 Ki events) per array per bin.
+    """
+
+    def __init__(self, rec: Recording, block: int = 1 << 21) -> None:
+        self.rec = rec
+        self.block = block
+        self.lo = 0
+        self.chunk = rec.events_at(0, 0)
+
+    def get(self, lo: int, hi: int) -> EventChunk:
+        if lo < self.lo or hi > self.lo + len(self.chunk):
+            self.lo = lo
+            self.chunk = self.rec.events_at(lo, max(hi, lo + self.block))
+        return self.chunk[lo - self.lo : hi - self.lo]
+
+
+def _write_shards(recs: list[Recording], kept: pd.DataFrame, output: Path, cfg: SplitConfig,
+                  sensor_size: tuple[int, int], use_frames: bool, progress: bool, codec: str | None) -> list[ShardInfo]:
+    from evprep.shards import DEFAULT_SHARD_CODEC
+
+    width, height = sensor_size
+    frame_bytes = width * height if use_frames else 0
+    infos: list[ShardInfo] = []
+    names = [r.name for r in recs]
+    bar = tqdm(total=len(kept), desc="writing shards", unit="bin", disable=not progress)
+    for split_code, split_name in ((TRAIN, SPLITS[0]), (TEST, SPLITS[1])):
+        blocks = [EventBlocks(r) for r in recs]
+        part = kept[kept["split"] == split_code]
+        cols = {c: part[c].to_numpy() for c in ("rec", "t_start", "t_end", "ev_lo", "ev_hi", "easting",
+                                                  "northing", "lat", "lon", "frame_index", "id", "role",
+                                                  "has_positive")}
+        groups = shard_groups(cols["ev_hi"] - cols["ev_lo"], max_bins=cfg.shard_bins,
+                              max_bytes=cfg.shard_mb * 1e6, frame_bytes=frame_bytes)
+        for index, sl in enumerate(groups):
+            writer = ShardWriter(output, shard_name(split_name, index), split=split_name, sensor_size=sensor_size,
+                                 config_hash=cfg.hash(), with_frames=use_frames,
+                                 codec=codec or DEFAULT_SHARD_CODEC)
+            for i in range(sl.start, sl.stop):
+                rec = recs[int(cols["rec"][i])]
+                chunk = blocks[int(cols["rec"][i])].get(int(cols["ev_lo"][i]), int(cols["ev_hi"][i]))
+                t_start = int(cols["t_start"][i])
+                writer.add_bin(
+                    id=int(cols["id"][i]), recording=names[int(cols["rec"][i])], role=int(cols["role"][i]),
+                    has_positive=bool(cols["has_positive"][i]), t_start=t_start, t_end=int(cols["t_end"][i]),
+                    easting=float(cols["easting"][i]), northing=float(cols["northing"][i]),
+                    lat=float(cols["lat"][i]), lon=float(cols["lon"][i]),
+                    x=chunk.x, y=chunk.y, t_rel=chunk.t - t_start, p=chunk.p,
+                    frame=rec.frame(int(cols["frame_index"][i])) if use_frames else None,
+                )
+                bar.update(1)
+            infos.append(writer.commit())
+    bar.close()
+    return infos

@@ -1,0 +1,428 @@
+"""The DVS pixel model of v2e (specs/v2e-model.md §1), vectorised with numpy, one frame at a time.
+
+Per frame the model is: lin-log brightness → intensity-dependent first-order low-pass (the photoreceptor)
+→ optional photoreceptor noise → leak (the memorised brightness drifts down) → threshold crossings counted
+against per-pixel thresholds → events on v2e's global sub-step grid, thinned by the refractory period →
+the memorised brightness credited with the kept events → shot noise.
+
+v2e loops over the M sub-steps of a frame in Python. Here every quantity is computed in closed form per
+pixel: a pixel with ``n`` crossings fires at sub-steps ``m1, m1 + q, m1 + 2q, …`` (``m1`` from its last event
+time, ``q = ⌊R/s⌋ + 1`` from the refractory period), so the events are produced by ``np.repeat`` of the pixel
+indices, their sub-step indices by arithmetic, and v2e's "random order within a sub-step" by one sort on
+(sub-step, random key). The cost is O(pixels + events) per frame whatever M is.
+
+Deliberate differences from v2e (documented in docs/emulator.md):
+
+* Times are integer µs: sub-step ``m`` of a frame interval (t0, t1] is at ``t0 + ⌊m·(t1 − t0)/M⌋``, so the
+  last sub-step is exactly t1; v2e uses float32 seconds.
+* The first frame defines the previous time (v2e starts ``t_previous`` at 0, a quirk that only matters when
+  the input does not start at t = 0).
+* The photoreceptor-noise gain uses the exact variance ratio of the first-order IIR instead of v2e's
+  Monte-Carlo estimate, and its ε is clamped to 1 (v2e leaves it unclamped, which diverges for ε > 2).
+* Shot noise is drawn by thinning when it is rare (the same per-pixel Bernoulli probabilities as v2e, but
+  without one uniform number per pixel per frame).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from evprep.emulator.params import (
+    LINLOG_THRESHOLD_DN,
+    MIN_THRESHOLD,
+    PHOTORECEPTOR_INTENSITY_OFFSET_DN,
+    PHOTORECEPTOR_INTENSITY_SCALE_DN,
+    SHOT_NOISE_INTEN_FACTOR,
+    DvsParams,
+)
+from evprep.events import EventChunk
+
+_LINLOG_SLOPE = math.log(LINLOG_THRESHOLD_DN) / LINLOG_THRESHOLD_DN
+#: Shot noise is drawn sparsely (thinning) when its largest per-pixel probability is below this.
+_SPARSE_SHOT_LIMIT = 0.05
+#: Photoreceptor-noise fit (Graca & Delbruck 2021, as used by v2e): log10(θ / v_n) as a cubic in x.
+_PRNOISE_FIT = (-0.0026, -0.036, -0.1949, 0.321)
+_PRNOISE_THRESHOLD_SAMPLES = 300
+
+
+def lin_log(intensity: np.ndarray | float) -> np.ndarray:
+    """v2e's lin-log map: linear below 20 DN, ln above, rounded to 8 decimals (float64), then float32."""
+    x = np.asarray(intensity, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        logged = np.log(np.maximum(x, LINLOG_THRESHOLD_DN))
+    out = np.where(x <= LINLOG_THRESHOLD_DN, x * _LINLOG_SLOPE, logged)
+    return (np.round(out * 1e8) / 1e8).astype(np.float32)
+
+
+def inverse_lin_log(value: np.ndarray) -> np.ndarray:
+    """DN whose lin-log is ``value`` (used to feed log-domain interpolated frames to the emulator)."""
+    v = np.asarray(value, dtype=np.float64)
+    return np.where(v <= math.log(LINLOG_THRESHOLD_DN), v / _LINLOG_SLOPE, np.exp(v)).astype(np.float32)
+
+
+_DN = np.arange(256, dtype=np.float64)
+#: For uint8 frames both per-pixel inputs of the model are table look-ups (exactly the computed values).
+_LINLOG_LUT = lin_log(_DN)
+_INTENSITY_LUT = ((_DN + PHOTORECEPTOR_INTENSITY_OFFSET_DN) / PHOTORECEPTOR_INTENSITY_SCALE_DN).astype(np.float32)
+
+
+@dataclass
+class EmulatorStats:
+    """Counters of one emulator run (they go into the recording's counts and the CLI summary)."""
+
+    frames: int = 0
+    on_events: int = 0
+    off_events: int = 0
+    shot_on_events: int = 0
+    shot_off_events: int = 0
+    refractory_suppressed: int = 0
+    max_substeps: int = 0
+    frames_lowpass_eps_over_0_3: int = 0
+    frames_count_over_100: int = 0
+    frames_shot_probability_over_1: int = 0
+
+    def to_dict(self) -> dict[str, int]:
+        return {f.name: int(getattr(self, f.name)) for f in fields(self)}
+
+    @property
+    def total_events(self) -> int:
+        return self.on_events + self.off_events + self.shot_on_events + self.shot_off_events
+
+
+class DvsEmulator:
+    """A streaming DVS emulator: feed grey frames (uint8 or float DN, H×W) with absolute µs times.
+
+    ``step(frame, t_us)`` returns the events of the interval since the previous frame as an
+    :class:`~evprep.events.EventChunk` (absolute µs, p 1 = ON, time-ordered). The first frame only
+    initialises the state and returns no events. The same seed and input give the same events.
+    """
+
+    def __init__(self, params: DvsParams, width: int, height: int, seed: int = 0) -> None:
+        if width <= 0 or height <= 0:
+            raise ValueError(f"sensor size must be positive, got {width}x{height}")
+        self.params = params
+        self.width = int(width)
+        self.height = int(height)
+        self.seed = int(seed)
+        self.stats = EmulatorStats()
+        # Two streams: the model's random draws (thresholds, leak, noise) and the event-order tie-breaks, so
+        # that an implementation with another ordering scheme can reproduce the model's draws exactly.
+        model_seq, order_seq = np.random.SeedSequence(self.seed).spawn(2)
+        self._rng = np.random.default_rng(model_seq)
+        self._order_rng = np.random.default_rng(order_seq)
+        self._n = self.width * self.height
+        self._t_prev: int | None = None
+        self._origin = 0
+        self._lp_tau_s = 1.0 / (2.0 * math.pi * params.cutoff_hz) if params.cutoff_hz > 0 else 0.0
+        self._photoreceptor: np.ndarray = np.empty(0, np.float32)
+        self._memorised: np.ndarray = np.empty(0, np.float32)
+        self._noise: np.ndarray | None = None
+        self._x_prev: np.ndarray = np.empty(0, np.float32)
+        self._last_event_us: np.ndarray = np.empty(0, np.float64)
+        self._theta_on: np.ndarray | np.float32 = np.float32(params.pos_thres)
+        self._theta_off: np.ndarray | np.float32 = np.float32(params.neg_thres)
+        self._rho_on: np.ndarray | np.float32 = np.float32(1.0)
+        self._rho_off: np.ndarray | np.float32 = np.float32(1.0)
+        self._leak_scale: np.ndarray = np.empty(0, np.float32)
+        self._noise_amplitude = 0.0
+
+    # -- state ----------------------------------------------------------------------------------
+    @property
+    def initialised(self) -> bool:
+        return self._t_prev is not None
+
+    @property
+    def thresholds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The frozen per-pixel ON and OFF thresholds as (H, W) arrays (after the first frame)."""
+        shape = (self.height, self.width)
+        return (np.broadcast_to(self._theta_on, (self._n,)).reshape(shape),
+                np.broadcast_to(self._theta_off, (self._n,)).reshape(shape))
+
+    @property
+    def memorised_brightness(self) -> np.ndarray:
+        return self._memorised.reshape(self.height, self.width)
+
+    @property
+    def photoreceptor(self) -> np.ndarray:
+        return self._photoreceptor.reshape(self.height, self.width)
+
+    # -- input conditioning ---------------------------------------------------------------------
+    def _inputs(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Lin-log brightness and the low-pass intensity factor (I + 20)/275, both flat float32."""
+        frame = np.asarray(frame)
+        if frame.shape != (self.height, self.width):
+            raise ValueError(f"frame must be ({self.height}, {self.width}) grey, got {frame.shape}")
+        if frame.dtype == np.uint8:
+            flat = frame.reshape(-1)
+            return np.take(_LINLOG_LUT, flat), np.take(_INTENSITY_LUT, flat)
+        dn = frame.astype(np.float32, copy=False).reshape(-1)
+        if not np.isfinite(dn).all():
+            raise ValueError("frame has non-finite values")
+        intensity = (dn + np.float32(PHOTORECEPTOR_INTENSITY_OFFSET_DN)) / np.float32(PHOTORECEPTOR_INTENSITY_SCALE_DN)
+        return lin_log(dn), intensity.astype(np.float32, copy=False)
+
+    def _initialise(self, brightness: np.ndarray, t_us: int) -> None:
+        p = self.params
+        rng = self._rng
+        self._photoreceptor = brightness.copy()
+        self._memorised = brightness.copy()
+        self._x_prev = brightness.copy()
+        if p.sigma_thres > 0:
+            on = rng.normal(p.pos_thres, p.sigma_thres, self._n)
+            off = rng.normal(p.neg_thres, p.sigma_thres, self._n)
+            self._theta_on = np.maximum(on, MIN_THRESHOLD).astype(np.float32)
+            self._theta_off = np.maximum(off, MIN_THRESHOLD).astype(np.float32)
+        else:
+            self._theta_on = np.float32(max(p.pos_thres, MIN_THRESHOLD))
+            self._theta_off = np.float32(max(p.neg_thres, MIN_THRESHOLD))
+        # Low-threshold pixels are noisier: shot-noise prefactor nominal/actual threshold.
+        self._rho_on = (np.float32(p.pos_thres) / self._theta_on).astype(np.float32)
+        self._rho_off = (np.float32(p.neg_thres) / self._theta_off).astype(np.float32)
+        # Frozen log-normal spread of the leak rates.
+        z = rng.standard_normal(self._n)
+        self._leak_scale = (10.0 ** (p.noise_rate_cov_decades * z)).astype(np.float32)
+        self._last_event_us = np.full(self._n, -p.refractory_period_s * 1e6, dtype=np.float64)
+        if p.photoreceptor_noise:
+            self._noise = np.zeros(self._n, np.float32)
+            self._noise_amplitude = _photoreceptor_noise_amplitude(p, rng)
+        self._origin = int(t_us)
+        self._t_prev = int(t_us)
+
+    # -- one frame ------------------------------------------------------------------------------
+    def step(self, frame: np.ndarray, t_us: int) -> EventChunk:
+        """Advance the model to the frame at ``t_us`` (absolute µs) and return the events since the last one."""
+        t_us = int(t_us)
+        brightness, intensity = self._inputs(frame)
+        if self._t_prev is None:
+            self._initialise(brightness, t_us)
+            self.stats.frames += 1
+            return EventChunk.empty()
+        if t_us <= self._t_prev:
+            raise ValueError(f"frame time {t_us} µs is not after the previous frame ({self._t_prev} µs)")
+        p = self.params
+        rng = self._rng
+        t_prev = self._t_prev
+        dt_us = t_us - t_prev
+        dt_s = dt_us * 1e-6
+        self.stats.frames += 1
+
+        # 1. Photoreceptor low-pass; the time constant shortens with intensity.
+        if p.cutoff_hz > 0:
+            eps = intensity * np.float32(dt_s / self._lp_tau_s)
+            if float(eps.max()) > 0.3:
+                self.stats.frames_lowpass_eps_over_0_3 += 1
+            np.minimum(eps, np.float32(1.0), out=eps)
+            self._photoreceptor = (np.float32(1.0) - eps) * self._photoreceptor + eps * brightness
+        else:
+            self._photoreceptor = brightness.copy()
+        x_new = self._photoreceptor
+        # 2. Photoreceptor noise (replaces shot noise): low-passed white noise added to the difference.
+        if self._noise is not None:
+            eps_n = min(dt_s / self._lp_tau_s, 1.0)
+            gain = math.sqrt((2.0 - eps_n) / eps_n)
+            white = rng.standard_normal(self._n, dtype=np.float32) * np.float32(gain * self._noise_amplitude)
+            self._noise = np.float32(1.0 - eps_n) * self._noise + np.float32(eps_n) * white
+            x_new = x_new + self._noise
+        # 4. Leak: the memorised brightness drifts down by one ON threshold every 1/rate seconds.
+        if p.leak_rate_hz > 0:
+            rate = self._leak_scale * np.float32(p.leak_rate_hz)
+            if p.leak_jitter_fraction > 0:
+                jitter = rng.standard_normal(self._n, dtype=np.float32)
+                rate = rate * (np.float32(1.0) - np.float32(p.leak_jitter_fraction) * jitter)
+            self._memorised = self._memorised - np.float32(dt_s) * rate * self._theta_on
+        # 5.–6. Threshold crossings per pixel (ON and OFF exclude each other: D has one sign).
+        diff = x_new - self._memorised
+        on_ratio = diff / self._theta_on
+        off_ratio = -diff / self._theta_off
+        on_idx = np.flatnonzero(on_ratio >= 1.0)
+        off_idx = np.flatnonzero(off_ratio >= 1.0)
+        n_on = np.floor(on_ratio[on_idx]).astype(np.int64)
+        n_off = np.floor(off_ratio[off_idx]).astype(np.int64)
+        pix = np.concatenate([on_idx, off_idx])
+        counts = np.concatenate([n_on, n_off])
+        polarity = np.concatenate([np.ones(len(on_idx), np.uint8), np.zeros(len(off_idx), np.uint8)])
+        if len(counts) and int(counts.max()) > 100:
+            self.stats.frames_count_over_100 += 1
+
+        if p.timing == "esim":
+            chunk, kept = self._esim_events(pix, counts, polarity, diff, x_new, t_prev, dt_us)
+        else:
+            chunk, kept = self._grid_events(pix, counts, polarity, t_prev, dt_us)
+        self._x_prev = x_new
+        # 9. Credit the kept events to the memorised brightness; the remainder stays in D.
+        if len(pix):
+            k_on, k_off = kept[: len(on_idx)], kept[len(on_idx):]
+            theta_on = self._theta_on[on_idx] if isinstance(self._theta_on, np.ndarray) else self._theta_on
+            theta_off = self._theta_off[off_idx] if isinstance(self._theta_off, np.ndarray) else self._theta_off
+            self._memorised[on_idx] += k_on.astype(np.float32) * theta_on
+            self._memorised[off_idx] -= k_off.astype(np.float32) * theta_off
+            self.stats.on_events += int(k_on.sum())
+            self.stats.off_events += int(k_off.sum())
+            self.stats.refractory_suppressed += int(counts.sum() - kept.sum())
+        # 10. Shot noise, stamped at the frame time, last in the frame.
+        if p.shot_noise_rate_hz > 0 and self._noise is None:
+            shot = self._shot_noise(intensity, dt_s, t_us)
+            if len(shot):
+                chunk = EventChunk.concatenate([chunk, shot])
+        self._t_prev = t_us
+        return chunk
+
+    # -- v2e timing: the global sub-step grid -----------------------------------------------------
+    def _grid_events(
+        self, pix: np.ndarray, counts: np.ndarray, polarity: np.ndarray, t_prev: int, dt_us: int
+    ) -> tuple[EventChunk, np.ndarray]:
+        if not len(pix):
+            return EventChunk.empty(), counts
+        substeps = max(int(counts.max()), 1)
+        self.stats.max_substeps = max(self.stats.max_substeps, substeps)
+        step_us = dt_us / substeps
+        refractory_us = self.params.refractory_period_s * 1e6
+        t_prev_rel = float(t_prev - self._origin)
+        if refractory_us > step_us:
+            # Kept sub-steps: the first m with t_prev + m·s − T > R (strict), then every q-th.
+            stride = math.floor(refractory_us / step_us) + 1
+            first = np.floor((self._last_event_us[pix] + refractory_us - t_prev_rel) / step_us).astype(np.int64) + 1
+            np.maximum(first, 1, out=first)
+            kept = np.where(first <= counts, (counts - first) // stride + 1, 0)
+            fired = kept > 0
+            last_m = first[fired] + (kept[fired] - 1) * stride
+            self._last_event_us[pix[fired]] = t_prev_rel + last_m * step_us
+        else:
+            stride = 1
+            first = np.ones(len(pix), np.int64)
+            kept = counts
+        total = int(kept.sum())
+        if total == 0:
+            return EventChunk.empty(), kept
+        owner = np.repeat(np.arange(len(pix)), kept)
+        starts = np.cumsum(kept) - kept
+        within = np.arange(total, dtype=np.int64) - starts[owner]
+        substep = first[owner] + within * stride
+        # v2e emits sub-step by sub-step, each block in a random order: sort by (sub-step, random rank).
+        rank = self._order_rng.permutation(total)
+        order = rank if substeps == 1 else np.argsort(substep * total + rank)
+        owner, substep = owner[order], substep[order]
+        flat = pix[owner]
+        t = t_prev + (substep * dt_us) // substeps
+        return EventChunk.from_arrays(flat % self.width, flat // self.width, t, polarity[owner]), kept
+
+    # -- ESIM timing: every crossing at its own linearly interpolated time ----------------------
+    def _esim_events(
+        self, pix: np.ndarray, counts: np.ndarray, polarity: np.ndarray, diff: np.ndarray, x_new: np.ndarray,
+        t_prev: int, dt_us: int,
+    ) -> tuple[EventChunk, np.ndarray]:
+        if not len(pix):
+            return EventChunk.empty(), counts
+        sign = np.where(polarity == 1, 1.0, -1.0)
+        theta_all_on = np.broadcast_to(self._theta_on, (self._n,))
+        theta_all_off = np.broadcast_to(self._theta_off, (self._n,))
+        theta = np.where(polarity == 1, theta_all_on[pix], theta_all_off[pix]).astype(np.float64)
+        # Signed distances (in the event's direction) from the reference to the start and the end of the frame.
+        start = sign * (self._x_prev[pix].astype(np.float64) - (x_new[pix] - diff[pix]).astype(np.float64))
+        travel = sign * (x_new[pix].astype(np.float64) - self._x_prev[pix].astype(np.float64))
+        moving = travel > 0
+        # Crossing j (1-based) is at fraction (j·θ − start)/travel; crossings already passed at the start
+        # (leak drift, suppressed change) are at the start; without motion towards them, at the end.
+        safe_travel = np.where(moving, travel, 1.0)
+        passed = np.where(moving, np.clip(np.floor(start / theta), 0, counts), counts).astype(np.int64)
+        first_frac = np.where(moving, ((passed + 1) * theta - start) / safe_travel, 1.0)
+        step_frac = np.where(moving, theta / safe_travel, 0.0)
+        at_start = np.where(moving, passed, counts)
+        at_start_time = np.where(moving, 0.0, 1.0)  # the crossings of a pixel not moving towards them: at the end
+        rest = counts - at_start
+        refractory_us = self.params.refractory_period_s * 1e6
+        t_prev_rel = float(t_prev - self._origin)
+        last = self._last_event_us[pix].copy()
+        # Group A: the crossings stacked at one time (at most one survives a refractory period > 0).
+        a_time = t_prev_rel + at_start_time * dt_us
+        a_kept = at_start
+        if refractory_us > 0:
+            a_kept = ((at_start > 0) & (a_time - last > refractory_us)).astype(np.int64)
+        last = np.where(a_kept > 0, a_time, last)
+        # Group B: an arithmetic progression of crossing times; the refractory rule keeps every q-th.
+        b_first = t_prev_rel + np.minimum(first_frac, 1.0) * dt_us
+        b_step = step_frac * dt_us
+        if refractory_us > 0:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                skip = np.where(b_step > 0, np.floor((last + refractory_us - b_first) / b_step) + 1, 0)
+                stride = np.where(b_step > 0, np.floor(refractory_us / b_step) + 1, 1)
+            skip = np.maximum(skip, 0).astype(np.int64)
+            stride = stride.astype(np.int64)
+            # A zero step (cannot happen for moving pixels) would make all crossings simultaneous.
+            b_kept = np.where(skip < rest, (rest - 1 - skip) // stride + 1, 0)
+        else:
+            skip = np.zeros(len(pix), np.int64)
+            stride = np.ones(len(pix), np.int64)
+            b_kept = rest
+        b_last = b_first + (skip + (b_kept - 1) * stride) * b_step
+        last = np.where(b_kept > 0, b_last, last)
+        if refractory_us > 0:
+            self._last_event_us[pix] = last
+        kept = a_kept + b_kept
+        total = int(kept.sum())
+        if total == 0:
+            return EventChunk.empty(), kept
+        owner_a = np.repeat(np.arange(len(pix)), a_kept)
+        owner_b = np.repeat(np.arange(len(pix)), b_kept)
+        starts_b = np.cumsum(b_kept) - b_kept
+        within_b = np.arange(len(owner_b), dtype=np.int64) - starts_b[owner_b]
+        t_a = a_time[owner_a]
+        t_b = b_first[owner_b] + (skip[owner_b] + within_b * stride[owner_b]) * b_step[owner_b]
+        owner = np.concatenate([owner_a, owner_b])
+        t_rel = np.concatenate([t_a, t_b]) - t_prev_rel
+        t_int = t_prev + np.clip(np.floor(t_rel), 0, dt_us).astype(np.int64)
+        order = np.lexsort((self._order_rng.permutation(total), t_int))
+        owner, t_int = owner[order], t_int[order]
+        flat = pix[owner]
+        return EventChunk.from_arrays(flat % self.width, flat // self.width, t_int, polarity[owner]), kept
+
+    # -- shot noise -----------------------------------------------------------------------------
+    def _shot_noise(self, intensity: np.ndarray, dt_s: float, t_us: int) -> EventChunk:
+        p = self.params
+        rng = self._rng
+        if p.shot_noise_rate_hz * dt_s > 1.0:
+            self.stats.frames_shot_probability_over_1 += 1
+        base = np.float32(p.shot_noise_rate_hz / 2.0 * dt_s) * (
+            np.float32(1.0) - np.float32(1.0 - SHOT_NOISE_INTEN_FACTOR) * intensity)
+        p_on = base * self._rho_on
+        p_off = base * self._rho_off
+        p_any = p_on + p_off
+        p_max = float(p_any.max())
+        if p_max <= 0:
+            return EventChunk.empty()
+        if p_max < _SPARSE_SHOT_LIMIT:
+            # Thinning: each pixel is a candidate with probability p_max (binomial count, uniform subset),
+            # then kept with p_any/p_max and made ON with p_on/p_any — the same per-pixel probabilities.
+            k = int(rng.binomial(self._n, p_max))
+            cand = np.sort(rng.choice(self._n, size=k, replace=False)) if k else np.empty(0, np.int64)
+            u = rng.random(k) * p_max
+            fire = u < p_any[cand]
+            on_mask = u < p_on[cand]
+            on_pix = cand[fire & on_mask]
+            off_pix = cand[fire & ~on_mask]
+        else:
+            u = rng.random(self._n, dtype=np.float32)
+            on_pix = np.flatnonzero(u > np.float32(1.0) - p_on)
+            off_pix = np.flatnonzero(u < p_off)
+        self.stats.shot_on_events += len(on_pix)
+        self.stats.shot_off_events += len(off_pix)
+        noisy = np.concatenate([on_pix, off_pix])
+        if not len(noisy):
+            return EventChunk.empty()
+        # A noise event resets the pixel's reference to the photoreceptor (and wipes its residual).
+        self._memorised[noisy] = self._photoreceptor[noisy]
+        pol = np.concatenate([np.ones(len(on_pix), np.uint8), np.zeros(len(off_pix), np.uint8)])
+        return EventChunk.from_arrays(noisy % self.width, noisy // self.width, np.full(len(noisy), t_us), pol)
+
+
+def _photoreceptor_noise_amplitude(params: DvsParams, rng: np.random.Generator) -> float:
+    """v_n of v2e's photoreceptor-noise model: the noise rms that gives the target event rate."""
+    x = math.log10(params.shot_noise_rate_hz / (2.0 * params.cutoff_hz))
+    a3, a2, a1, a0 = _PRNOISE_FIT
+    y = a3 * x**3 + a2 * x**2 + a1 * x + a0
+    on = params.pos_thres + params.sigma_thres * rng.standard_normal(_PRNOISE_THRESHOLD_SAMPLES)
+    off = params.neg_thres + params.sigma_thres * rng.standard_normal(_PRNOISE_THRESHOLD_SAMPLES)
+    return float(np.mean(np.minimum(on, off) * 10.0 ** (-y)))

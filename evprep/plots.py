@@ -1,0 +1,76 @@
+"""The map of a split: bins coloured by split and role, one marker per recording, the cells behind them.
+
+This is the picture a user looks at to trust the split: test cells shaded, training bins never inside
+the buffer around them, queries and database bins of every traversal on the same streets.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only; never a window (and no display on servers)
+
+import matplotlib.pyplot as plt  # noqa: E402
+import pandas as pd  # noqa: E402
+from matplotlib.collections import PatchCollection  # noqa: E402
+from matplotlib.patches import Rectangle  # noqa: E402
+
+MARKERS = ("o", "s", "^", "v", "D", "P", "X", "<", ">", "*", "h", "p")
+COLOURS = {("train", 0): "#1f77b4", ("train", 1): "#17becf", ("test", 0): "#d62728", ("test", 1): "#ff9896"}
+LABELS = {("train", 0): "train database", ("train", 1): "train query", ("test", 0): "test database",
+          ("test", 1): "test query"}
+
+
+def plot_split(manifest: dict[str, Any], bins: pd.DataFrame, output: str | os.PathLike[str], *,
+               title: str | None = None, max_points: int = 200_000) -> Path:
+    """Write the map as PNG (or any format matplotlib infers from the suffix), atomically."""
+    output = Path(output)
+    fig, ax = plt.subplots(figsize=(9, 9), dpi=120)
+    cell = float(manifest["cells"]["cell_m"])
+    for split, colour in (("train", "#1f77b4"), ("test", "#d62728")):
+        patches = [Rectangle((ix * cell, iy * cell), cell, cell) for ix, iy in manifest["cells"][split]]
+        ax.add_collection(PatchCollection(patches, facecolor=colour, alpha=0.08, edgecolor=colour, linewidth=0.6))
+    step = max(1, len(bins) // max_points)  # thin huge datasets evenly; the picture stays the same
+    shown = bins.iloc[::step]
+    recordings = sorted(bins["recording"].unique())
+    for r_index, recording in enumerate(recordings):
+        mine = shown[shown["recording"] == recording]
+        marker = MARKERS[r_index % len(MARKERS)]
+        for key, colour in COLOURS.items():
+            sel = mine[(mine["split"] == key[0]) & (mine["role"] == key[1])]
+            if len(sel):
+                ax.scatter(sel["easting"], sel["northing"], s=8, c=colour, marker=marker, linewidths=0, alpha=0.8)
+    # Legend: colours for split/role, marker shapes for recordings (drawn as grey proxies).
+    for key, colour in COLOURS.items():
+        ax.scatter([], [], c=colour, marker="o", s=30, label=LABELS[key])
+    for r_index, recording in enumerate(recordings):
+        ax.scatter([], [], c="grey", marker=MARKERS[r_index % len(MARKERS)], s=30, label=recording)
+    g = manifest["guarantee"]
+    ax.set_title(title or (f"{len(bins):,} bins, cells {cell:g} m, buffer {g['buffer_m']:g} m, "
+                           f"min train-test distance {g['min_train_test_distance_m']:.1f} m"), fontsize=10)
+    ax.set_xlabel(f"easting (m, {manifest['crs']})")
+    ax.set_ylabel("northing (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.autoscale_view()
+    ax.legend(loc="best", fontsize=8, markerscale=1.0, framealpha=0.9)
+    ax.grid(False)
+    fig.tight_layout()
+    tmp = output.with_name(output.name + ".partial")
+    fig.savefig(tmp, format=output.suffix.lstrip(".") or "png")
+    plt.close(fig)
+    os.replace(tmp, output)
+    return output
+
+
+def plot_shard_dir(directory: str | os.PathLike[str], output: str | os.PathLike[str]) -> Path:
+    from evprep.shards import ShardSet
+
+    shards = ShardSet(directory, verify=False)
+    try:
+        return plot_split(shards.manifest, shards.bins, output)
+    finally:
+        shards.close()

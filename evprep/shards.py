@@ -1,0 +1,473 @@
+"""The shard directory (DESIGN §5): shard files, the manifest, checksums, the reader the trainer uses.
+
+Layout of a directory written by ``evprep split``::
+
+    manifest.json            written last, atomically; a directory without it is not a dataset
+    stats.csv                the split statistics (evprep stats)
+    train/shard-00000.h5     bins of the training split
+    test/shard-00000.h5      bins of the test split
+
+A shard file holds the concatenated events of its bins (``events/x``, ``events/y`` uint16,
+``events/t`` uint32 µs since the bin's start, ``events/p`` uint8), one row per bin in ``bins/*``
+(``event_offset`` has n + 1 entries; bin i's events are ``event_offset[i]:event_offset[i + 1]``) and,
+optionally, ``frames/image`` (n, H, W) uint8, the intensity frame nearest each bin's centre.
+
+Shards and the manifest are written under ``<name>.partial`` and renamed when complete. The same bins
+written in the same order give byte-identical files (no timestamps are stored), which is what makes
+``evprep split`` reproducible.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import Any, NamedTuple
+
+import h5py
+import numpy as np
+import pandas as pd
+
+from evprep import __version__
+from evprep.errors import ShardError
+from evprep.recording import CODECS
+
+SHARD_FORMAT = "evprep.shard"
+MANIFEST_FORMAT = "evprep.shards"
+FORMAT_VERSION = 1
+MANIFEST_NAME = "manifest.json"
+SPLITS = ("train", "test")
+#: Chosen by pipelines/bench/bench_split.py: random bin reads are the trainer's hot path (docs/split.md).
+DEFAULT_SHARD_CODEC = "none"
+SHARD_EVENT_CHUNK = 1 << 16
+BYTES_PER_EVENT = 7  # x, y: 2 + 2, t: 4, p: 1 (uncompressed)
+THRESHOLD_KEYS = ("lambda_m", "delta_m", "phi_m", "random_negatives", "hard_negatives")
+
+
+class BinData(NamedTuple):
+    """One bin as the trainer gets it; ``t`` is µs since the bin's ``t_start``."""
+
+    id: int
+    recording: str
+    x: np.ndarray
+    y: np.ndarray
+    t: np.ndarray
+    p: np.ndarray
+    easting: float
+    northing: float
+    frame: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class ShardInfo:
+    path: str  # relative to the shard directory, with "/" separators
+    split: str
+    sha256: str
+    bins: int
+    events: int
+    bytes: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"path": self.path, "split": self.split, "sha256": self.sha256, "bins": self.bins,
+                "events": self.events, "bytes": self.bytes}
+
+
+def sha256_file(path: str | os.PathLike[str], block: int = 1 << 22) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while chunk := fh.read(block):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def shard_name(split: str, index: int) -> str:
+    return f"{split}/shard-{index:05d}.h5"
+
+
+# -- writing ----------------------------------------------------------------------------------------
+
+
+class ShardWriter:
+    """Collects bins in memory (bounded by the caller's shard size) and writes one shard file on commit."""
+
+    def __init__(
+        self,
+        directory: Path,
+        relative: str,
+        *,
+        split: str,
+        sensor_size: tuple[int, int],
+        config_hash: str,
+        with_frames: bool,
+        codec: str = DEFAULT_SHARD_CODEC,
+    ) -> None:
+        self.directory = directory
+        self.relative = relative
+        self.split = split
+        self.sensor_size = sensor_size
+        self.config_hash = config_hash
+        self.with_frames = with_frames
+        self.codec = CODECS[codec]
+        self._events: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        self._rows: dict[str, list[Any]] = {k: [] for k in (
+            "id", "recording", "role", "has_positive", "t_start", "t_end", "easting", "northing", "lat", "lon")}
+        self._frames: list[np.ndarray] = []
+        self.n_events = 0
+        self._committed = False
+
+    def __len__(self) -> int:
+        return len(self._rows["id"])
+
+    @property
+    def approx_bytes(self) -> int:
+        width, height = self.sensor_size
+        return self.n_events * BYTES_PER_EVENT + (len(self) * width * height if self.with_frames else 0)
+
+    def add_bin(
+        self,
+        *,
+        id: int,  # noqa: A002 - the column's name
+        recording: str,
+        role: int,
+        has_positive: bool,
+        t_start: int,
+        t_end: int,
+        easting: float,
+        northing: float,
+        lat: float,
+        lon: float,
+        x: np.ndarray,
+        y: np.ndarray,
+        t_rel: np.ndarray,
+        p: np.ndarray,
+        frame: np.ndarray | None = None,
+    ) -> None:
+        if len(t_rel) and (int(t_rel.min()) < 0 or int(t_rel.max()) > np.iinfo(np.uint32).max):
+            raise ShardError(f"bin {id}: event times do not fit uint32 µs since the bin start", path=self.relative)
+        self._events.append((
+            np.asarray(x, np.uint16), np.asarray(y, np.uint16), np.asarray(t_rel, np.uint32), np.asarray(p, np.uint8)
+        ))
+        for key, value in (("id", id), ("recording", recording), ("role", role), ("has_positive", has_positive),
+                           ("t_start", t_start), ("t_end", t_end), ("easting", easting), ("northing", northing),
+                           ("lat", lat), ("lon", lon)):
+            self._rows[key].append(value)
+        if self.with_frames:
+            if frame is None:
+                raise ShardError(f"bin {id}: this shard stores frames but the bin has none", path=self.relative)
+            self._frames.append(np.asarray(frame, np.uint8))
+        self.n_events += len(t_rel)
+
+    def commit(self) -> ShardInfo:
+        """Write ``<name>.partial``, then rename it; returns the shard's manifest entry."""
+        final = self.directory / self.relative
+        final.parent.mkdir(parents=True, exist_ok=True)
+        tmp = final.with_name(final.name + ".partial")
+        tmp.unlink(missing_ok=True)
+        try:
+            self._write(tmp)
+            os.replace(tmp, final)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+        self._committed = True
+        return ShardInfo(self.relative, self.split, sha256_file(final), len(self), self.n_events,
+                         final.stat().st_size)
+
+    def _write(self, path: Path) -> None:
+        n = len(self)
+        counts = np.array([len(e[2]) for e in self._events], dtype=np.int64)
+        offsets = np.zeros(n + 1, dtype=np.int64)
+        np.cumsum(counts, out=offsets[1:])
+        kw = self.codec.dataset_kwargs()
+        width, height = self.sensor_size
+        # libver pinned and no timestamps: identical content gives identical bytes.
+        with h5py.File(path, "w", libver=("v110", "v110"), track_order=False) as h5:
+            attrs = h5.attrs
+            attrs["format"] = SHARD_FORMAT
+            attrs["format_version"] = FORMAT_VERSION
+            attrs["sensor_width"] = int(width)
+            attrs["sensor_height"] = int(height)
+            attrs["time_unit"] = "us"
+            attrs["split"] = self.split
+            attrs["config_hash"] = self.config_hash
+            attrs["evprep_version"] = __version__
+            attrs["compression"] = self.codec.name
+            ev = h5.create_group("events")
+            for k, (name, dtype) in enumerate((("x", np.uint16), ("y", np.uint16), ("t", np.uint32),
+                                                ("p", np.uint8))):
+                data = np.concatenate([e[k] for e in self._events]) if n else np.empty(0, dtype)
+                if self.codec.name == "none" or len(data) == 0:
+                    ev.create_dataset(name, data=data.astype(dtype, copy=False), track_times=False)
+                else:
+                    ev.create_dataset(name, data=data.astype(dtype, copy=False), track_times=False,
+                                      chunks=(min(SHARD_EVENT_CHUNK, len(data)),), **kw)
+            bins = h5.create_group("bins")
+            rows = self._rows
+            columns: list[tuple[str, np.ndarray]] = [
+                ("event_offset", offsets),
+                ("id", np.asarray(rows["id"], np.int64)),
+                ("role", np.asarray(rows["role"], np.uint8)),
+                ("has_positive", np.asarray(rows["has_positive"], np.bool_)),
+                ("t_start", np.asarray(rows["t_start"], np.int64)),
+                ("t_end", np.asarray(rows["t_end"], np.int64)),
+                ("easting", np.asarray(rows["easting"], np.float64)),
+                ("northing", np.asarray(rows["northing"], np.float64)),
+                ("lat", np.asarray(rows["lat"], np.float64)),
+                ("lon", np.asarray(rows["lon"], np.float64)),
+            ]
+            for name, data in columns:
+                bins.create_dataset(name, data=data, track_times=False)
+            bins.create_dataset("recording", data=np.asarray(rows["recording"], dtype=object),
+                                dtype=h5py.string_dtype(), track_times=False)
+            if self.with_frames:
+                images = np.stack(self._frames) if n else np.empty((0, height, width), np.uint8)
+                h5.create_group("frames").create_dataset(
+                    "image", data=images, track_times=False,
+                    chunks=(1, height, width) if n else None, **(kw if n else {}))
+
+
+# -- the manifest -----------------------------------------------------------------------------------
+
+
+def write_manifest(directory: Path, manifest: dict[str, Any]) -> Path:
+    """Write ``manifest.json`` atomically (temporary name, fsync, rename): the dataset's commit point."""
+    final = directory / MANIFEST_NAME
+    tmp = final.with_name(final.name + ".partial")
+    text = json.dumps(manifest, indent=2, sort_keys=False, allow_nan=False)
+    with open(tmp, "w", encoding="utf-8") as fh:
+        fh.write(text + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, final)
+    return final
+
+
+def read_manifest(directory: str | os.PathLike[str]) -> dict[str, Any]:
+    directory = Path(directory)
+    path = directory / MANIFEST_NAME
+    if not directory.is_dir():
+        raise ShardError("no such shard directory", path=directory)
+    if not path.is_file():
+        raise ShardError("no manifest.json: not a complete shard directory (write one with evprep split)",
+                         path=directory)
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ShardError(f"not valid JSON ({err})", path=path) from None
+    if not isinstance(manifest, dict) or manifest.get("format") != MANIFEST_FORMAT:
+        fmt = manifest.get("format") if isinstance(manifest, dict) else None
+        raise ShardError(f"not an evprep shard manifest (format is {fmt!r}, expected {MANIFEST_FORMAT!r})",
+                         path=path)
+    version = manifest.get("format_version")
+    if not isinstance(version, int) or version > FORMAT_VERSION:
+        raise ShardError(f"manifest format version {version!r} is not supported by this evprep "
+                         f"(reads up to {FORMAT_VERSION})", path=path)
+    for key in ("shards", "thresholds", "sensor_size", "crs"):
+        if key not in manifest:
+            raise ShardError(f"manifest has no {key!r}", path=path)
+    shards = manifest["shards"]
+    if not isinstance(shards, list) or not all(
+        isinstance(s, dict) and {"path", "sha256", "bins", "split"} <= set(s) for s in shards
+    ):
+        raise ShardError("'shards' must be a list of entries with path, split, sha256 and bins", path=path)
+    missing = [k for k in THRESHOLD_KEYS if k not in manifest["thresholds"]]
+    if missing:
+        raise ShardError(f"thresholds lack {', '.join(missing)}", path=path)
+    return manifest
+
+
+def check_shards(directory: str | os.PathLike[str], manifest: dict[str, Any]) -> list[str]:
+    """Re-hash every shard; returns one line per problem (missing, size or sha256 differs), empty if all match."""
+    directory = Path(directory)
+    problems: list[str] = []
+    for entry in manifest["shards"]:
+        path = directory / entry["path"]
+        if not path.is_file():
+            problems.append(f"{entry['path']}: missing")
+            continue
+        if "bytes" in entry and path.stat().st_size != entry["bytes"]:
+            problems.append(f"{entry['path']}: size {path.stat().st_size} bytes, manifest says {entry['bytes']}")
+            continue
+        digest = sha256_file(path)
+        if digest != entry["sha256"]:
+            problems.append(f"{entry['path']}: sha256 {digest[:12]}… differs from the manifest's "
+                            f"{entry['sha256'][:12]}…")
+    return problems
+
+
+# -- reading ----------------------------------------------------------------------------------------
+
+BIN_COLUMNS = ("id", "split", "role", "recording", "t_start", "t_end", "easting", "northing", "lat", "lon",
+               "n_events", "has_positive", "shard", "row")
+
+
+class ShardSet:
+    """Read access to a shard directory: the bins table and one bin at a time.
+
+    Files are opened on first use and re-opened in a process forked after that (the process id is
+    checked), so one ShardSet can be handed to torch DataLoader workers. With ``verify=True`` every
+    shard's sha256 is checked against the manifest before anything is read.
+    """
+
+    def __init__(self, directory: str | os.PathLike[str], verify: bool = True) -> None:
+        self.directory = Path(directory)
+        self.manifest = read_manifest(self.directory)
+        if verify:
+            problems = check_shards(self.directory, self.manifest)
+            if problems:
+                raise ShardError(
+                    f"{len(problems)} shard(s) do not match the manifest: {'; '.join(problems)}", path=self.directory
+                )
+        self._shard_paths = [entry["path"] for entry in self.manifest["shards"]]
+        self._offsets: list[np.ndarray] = []
+        self.bins = self._load_bins()
+        self._shard_index = self.bins["shard"].map({p: k for k, p in enumerate(self._shard_paths)}).to_numpy()
+        self._rows = self.bins["row"].to_numpy()
+        # Plain arrays: read_bin is the trainer's hot path and pandas row access costs ~100 µs.
+        self._ids = self.bins["id"].to_numpy()
+        self._recordings = self.bins["recording"].to_numpy()
+        self._easting = self.bins["easting"].to_numpy()
+        self._northing = self.bins["northing"].to_numpy()
+        self._files: dict[int, h5py.File] = {}
+        self._pid = os.getpid()
+
+    # -- metadata ---------------------------------------------------------------------------------
+    @property
+    def thresholds(self) -> dict[str, Any]:
+        return {k: self.manifest["thresholds"][k] for k in THRESHOLD_KEYS}
+
+    @property
+    def sensor_size(self) -> tuple[int, int]:
+        width, height = self.manifest["sensor_size"]
+        return int(width), int(height)
+
+    @property
+    def crs(self) -> str:
+        return str(self.manifest["crs"])
+
+    @property
+    def has_frames(self) -> bool:
+        return bool(self.manifest.get("has_frames", False))
+
+    def __len__(self) -> int:
+        return len(self.bins)
+
+    # -- the bins table ---------------------------------------------------------------------------
+    def _load_bins(self) -> pd.DataFrame:
+        parts: list[pd.DataFrame] = []
+        for entry in self.manifest["shards"]:
+            path = self.directory / entry["path"]
+            try:
+                with h5py.File(path, "r") as h5:
+                    if h5.attrs.get("format") != SHARD_FORMAT:
+                        raise ShardError(f"not an evprep shard (format {h5.attrs.get('format')!r})", path=path)
+                    grp = h5["bins"]
+                    offsets = grp["event_offset"][:].astype(np.int64)
+                    n = len(offsets) - 1
+                    if n != int(entry["bins"]):
+                        raise ShardError(f"has {n} bins, the manifest says {entry['bins']}", path=path)
+                    frame = pd.DataFrame({
+                        "id": grp["id"][:].astype(np.int64),
+                        "split": entry["split"],
+                        "role": grp["role"][:].astype(np.int64),
+                        "recording": [r.decode() if isinstance(r, bytes) else str(r) for r in grp["recording"][:]],
+                        "t_start": grp["t_start"][:].astype(np.int64),
+                        "t_end": grp["t_end"][:].astype(np.int64),
+                        "easting": grp["easting"][:].astype(np.float64),
+                        "northing": grp["northing"][:].astype(np.float64),
+                        "lat": grp["lat"][:].astype(np.float64),
+                        "lon": grp["lon"][:].astype(np.float64),
+                        "n_events": np.diff(offsets),
+                        "has_positive": grp["has_positive"][:].astype(bool),
+                        "shard": entry["path"],
+                        "row": np.arange(n, dtype=np.int64),
+                    })
+            except (OSError, KeyError) as err:
+                raise ShardError(f"cannot read the shard's bins table ({err})", path=path) from None
+            self._offsets.append(offsets)
+            parts.append(frame)
+        if not parts:
+            return pd.DataFrame({c: pd.Series(dtype=object) for c in BIN_COLUMNS})
+        table = pd.concat(parts, ignore_index=True)
+        if not table["id"].is_unique:
+            raise ShardError("bin ids are not unique across the shards", path=self.directory)
+        return table
+
+    # -- reading bins -----------------------------------------------------------------------------
+    def _file(self, shard: int) -> h5py.File:
+        pid = os.getpid()
+        if pid != self._pid:
+            # A forked worker must not share the parent's HDF5 handles: forget them and open its own.
+            self._files = {}
+            self._pid = pid
+        h5 = self._files.get(shard)
+        if h5 is None:
+            path = self.directory / self._shard_paths[shard]
+            try:
+                h5 = h5py.File(path, "r")
+            except OSError as err:
+                raise ShardError(f"cannot open shard ({err})", path=path) from None
+            self._files[shard] = h5
+        return h5
+
+    def read_bin(self, i: int) -> BinData:
+        """Events, position and frame of the bin at positional row ``i`` of :attr:`bins`."""
+        if not 0 <= i < len(self.bins):
+            raise IndexError(f"bin {i} out of range (0..{len(self.bins) - 1})")
+        shard = int(self._shard_index[i])
+        row = int(self._rows[i])
+        h5 = self._file(shard)
+        offsets = self._offsets[shard]
+        lo, hi = int(offsets[row]), int(offsets[row + 1])
+        ev = h5["events"]
+        frame = h5["frames/image"][row] if "frames" in h5 else None
+        return BinData(
+            id=int(self._ids[i]), recording=str(self._recordings[i]),
+            x=ev["x"][lo:hi], y=ev["y"][lo:hi], t=ev["t"][lo:hi].astype(np.int64), p=ev["p"][lo:hi],
+            easting=float(self._easting[i]), northing=float(self._northing[i]), frame=frame,
+        )
+
+    def close(self) -> None:
+        for h5 in self._files.values():
+            h5.close()
+        self._files = {}
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_files"] = {}  # handles never travel to another process
+        return state
+
+    def __enter__(self) -> ShardSet:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+def split_bins(bins: pd.DataFrame, split: str, role: int | None = None) -> pd.DataFrame:
+    """Rows of one split (and role) — a convenience for users of :attr:`ShardSet.bins`."""
+    mask = bins["split"] == split
+    if role is not None:
+        mask &= bins["role"] == role
+    return bins[mask]
+
+
+def shard_groups(n_events: np.ndarray, *, max_bins: int, max_bytes: float, frame_bytes: int) -> Iterable[slice]:
+    """Consecutive slices of bins, each at most ``max_bins`` bins and (unless one bin is larger) ``max_bytes``."""
+    start = 0
+    size = 0.0
+    n = len(n_events)
+    for i in range(n):
+        bin_bytes = float(n_events[i]) * BYTES_PER_EVENT + frame_bytes
+        if i > start and (i - start >= max_bins or size + bin_bytes > max_bytes):
+            yield slice(start, i)
+            start, size = i, 0.0
+        size += bin_bytes
+    if n > start:
+        yield slice(start, n)

@@ -1,0 +1,97 @@
+"""The split statistics table: one row per recording with the paper's columns, plus an ``all`` row.
+
+Columns (the paper's appendix tables first): ``total`` (bins in the shards), ``db_train``, ``q_train``,
+``db_test``, ``q_test``, ``random_negatives``, ``hard_negatives``; then ``duration_s``, ``distance_m``,
+``events`` (of the recording), ``mean_events_per_bin`` (of its bins in the shards), the bins dropped by
+each reason, the training bins removed by the buffer, and the queries without a positive per split.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from evprep.binning import DROP_REASONS
+
+PAPER_COLUMNS = ("total", "db_train", "q_train", "db_test", "q_test", "random_negatives", "hard_negatives")
+COLUMNS = (
+    "recording", *PAPER_COLUMNS, "duration_s", "distance_m", "events", "mean_events_per_bin",
+    *(f"dropped_{r}" for r in DROP_REASONS), "buffer_removed", "q_train_without_positive", "q_test_without_positive",
+)
+
+
+def _split_code(split: pd.Series) -> np.ndarray:
+    # Bins tables carry the split as text ("train"/"test"); the builder's working table as 0/1.
+    if split.dtype == object or pd.api.types.is_string_dtype(split):
+        return np.where(split.to_numpy() == "test", 1, 0)
+    return split.to_numpy()
+
+
+def stats_from_parts(manifest: dict[str, Any], bins: pd.DataFrame) -> pd.DataFrame:
+    """The table from a manifest and a bins table (columns recording, split, role, has_positive, n_events)."""
+    split = _split_code(bins["split"])
+    role = bins["role"].to_numpy()
+    has = bins["has_positive"].to_numpy().astype(bool)
+    n_events = (bins["n_events"].to_numpy() if "n_events" in bins
+                else (bins["ev_hi"] - bins["ev_lo"]).to_numpy())
+    rec = bins["recording"].to_numpy()
+    thresholds = manifest["thresholds"]
+    rows = []
+    for facts in manifest["recordings"]:
+        mine = rec == facts["name"]
+        q_train = mine & (split == 0) & (role == 1)
+        q_test = mine & (split == 1) & (role == 1)
+        total = int(mine.sum())
+        rows.append({
+            "recording": facts["name"],
+            "total": total,
+            "db_train": int((mine & (split == 0) & (role == 0)).sum()),
+            "q_train": int(q_train.sum()),
+            "db_test": int((mine & (split == 1) & (role == 0)).sum()),
+            "q_test": int(q_test.sum()),
+            "random_negatives": int(thresholds["random_negatives"]),
+            "hard_negatives": int(thresholds["hard_negatives"]),
+            "duration_s": float(facts["duration_s"]),
+            "distance_m": float(facts["distance_m"]),
+            "events": int(facts["events"]),
+            "mean_events_per_bin": float(n_events[mine].mean()) if total else 0.0,
+            **{f"dropped_{r}": int(facts["dropped"].get(r, 0)) for r in DROP_REASONS},
+            "buffer_removed": int(facts["buffer_removed"]),
+            "q_train_without_positive": int((q_train & ~has).sum()),
+            "q_test_without_positive": int((q_test & ~has).sum()),
+        })
+    table = pd.DataFrame(rows, columns=list(COLUMNS))
+    all_row: dict[str, Any] = {c: table[c].sum() for c in COLUMNS[1:]}
+    all_row["recording"] = "all"
+    all_row["random_negatives"] = int(thresholds["random_negatives"])
+    all_row["hard_negatives"] = int(thresholds["hard_negatives"])
+    all_row["mean_events_per_bin"] = float(n_events.mean()) if len(n_events) else 0.0
+    table = pd.concat([table, pd.DataFrame([all_row], columns=list(COLUMNS))], ignore_index=True)
+    for c in COLUMNS[1:]:
+        if c not in ("duration_s", "distance_m", "mean_events_per_bin"):
+            table[c] = table[c].astype(np.int64)
+    return table
+
+
+def shard_stats(directory: str | os.PathLike[str]) -> pd.DataFrame:
+    """The table of a shard directory (reads the manifest and the bins tables; checksums are verify's job)."""
+    from evprep.shards import ShardSet
+
+    shards = ShardSet(Path(directory), verify=False)
+    try:
+        return stats_from_parts(shards.manifest, shards.bins)
+    finally:
+        shards.close()
+
+
+def write_stats(table: pd.DataFrame, path: str | os.PathLike[str]) -> Path:
+    """CSV, written under a temporary name and renamed."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".partial")
+    table.to_csv(tmp, index=False, float_format="%.3f")
+    os.replace(tmp, path)
+    return path

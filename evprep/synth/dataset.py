@@ -1,0 +1,150 @@
+"""A tiny, valid shard directory in a few seconds: for the trainer's tests and for trying the tools.
+
+Several traversals of one closed route are written as recording files with :class:`RecordingWriter`
+and split with :func:`evprep.dataset.build_split`. The scene is a row of vertical stripes fixed to the
+route (positions, heights and polarities drawn from the route seed), seen by a sideways camera: the
+same place gives similar events on every traversal, different places give different ones, so a model
+can actually learn something from it. GPS (10 Hz, UTM 18N around West Philadelphia, ~0.5 m noise),
+the traversal's speed wobble and the sensor noise come from the traversal seed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from evprep.geo import track_from_wgs84, unproject_to_wgs84
+from evprep.recording import RecordingWriter
+
+CRS = "EPSG:32618"
+ORIGIN_E, ORIGIN_N = 483_497.0, 4_422_470.0
+M_PER_PX = 0.02  # along-route metres per pixel column of the stripe world
+T0_US = 1_600_000_000_000_000
+
+
+@dataclass(frozen=True)
+class TinyRoute:
+    width_m: float = 90.0
+    height_m: float = 60.0
+    sensor_size: tuple[int, int] = (64, 48)
+    speed_mps: float = 10.0
+    step_us: int = 5_000  # event generation step
+    events_per_step: int = 60
+    frame_hz: float = 20.0
+    gps_hz: float = 10.0
+
+    @property
+    def length_m(self) -> float:
+        return 2 * (self.width_m + self.height_m)
+
+
+def route_xy(route: TinyRoute, s: np.ndarray) -> np.ndarray:
+    """Position (local metres) at arc length ``s`` along a rectangle, counter-clockwise from the origin."""
+    w, h = route.width_m, route.height_m
+    s = np.mod(s, route.length_m)
+    x = np.select([s < w, s < w + h, s < 2 * w + h], [s, w, w - (s - w - h)], 0.0)
+    y = np.select([s < w, s < w + h, s < 2 * w + h], [0.0, s - w, h], h - (s - 2 * w - h))
+    return np.column_stack([x, y])
+
+
+def stripe_world(route: TinyRoute, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Stripes along the route: position (m), top row, bottom row, polarity."""
+    rng = np.random.default_rng([seed, 7])
+    gaps = rng.uniform(0.05, 0.4, int(route.length_m / 0.05))
+    pos = np.cumsum(gaps)
+    pos = pos[pos < route.length_m]
+    height = route.sensor_size[1]
+    top = rng.integers(0, height // 2, len(pos))
+    bottom = top + rng.integers(height // 4, height // 2 + 1, len(pos))
+    return pos, top, np.minimum(bottom, height), rng.integers(0, 2, len(pos)).astype(np.uint8)
+
+
+def write_traversal(path: Path, route: TinyRoute, *, seed: int, traversal: int, laps: float, frames: bool) -> Path:
+    rng = np.random.default_rng([seed, traversal])
+    width, height = route.sensor_size
+    duration_s = laps * route.length_m / route.speed_mps
+    n_steps = int(duration_s * 1e6 / route.step_us)
+    t_steps = np.arange(n_steps + 1, dtype=np.int64) * route.step_us
+    wobble = 1 + 0.1 * np.sin(2 * np.pi * t_steps / 7e6 + rng.uniform(0, 6))
+    s = np.concatenate([[0.0], np.cumsum(route.speed_mps * wobble[1:] * route.step_us / 1e6)])
+    s += rng.uniform(0, 2.0)  # traversals start at slightly different places
+    stripes, top, bottom, polarity = stripe_world(route, seed)
+    t0 = T0_US + traversal * 3_600_000_000
+
+    xs, ys, ts, ps = [], [], [], []
+    half_view = width / 2 * M_PER_PX
+    for k in range(n_steps):
+        here = np.mod(s[k], route.length_m)
+        rel = np.mod(stripes - here + half_view, route.length_m)
+        visible = np.flatnonzero(rel < 2 * half_view)
+        n_ev = rng.poisson(route.events_per_step)
+        if len(visible):
+            pick = visible[rng.integers(0, len(visible), n_ev)]
+            col = (rel[pick] / M_PER_PX).astype(np.int64)
+            row = rng.integers(top[pick], np.maximum(bottom[pick], top[pick] + 1))
+            pol = polarity[pick]
+        else:
+            col = rng.integers(0, width, n_ev)
+            row = rng.integers(0, height, n_ev)
+            pol = rng.integers(0, 2, n_ev).astype(np.uint8)
+        noise = rng.random(n_ev) < 0.1  # background activity
+        col = np.where(noise, rng.integers(0, width, n_ev), col)
+        xs.append(np.clip(col, 0, width - 1))
+        ys.append(np.clip(row, 0, height - 1))
+        ts.append(np.sort(t0 + t_steps[k] + rng.integers(0, route.step_us, n_ev)))
+        ps.append(pol)
+
+    gps_t = np.arange(0, int(duration_s * 1e6) + 1, int(1e6 / route.gps_hz), dtype=np.int64)
+    gps_xy = route_xy(route, np.interp(gps_t, t_steps, s)) + rng.normal(0, 0.5, (len(gps_t), 2))
+    lat, lon = unproject_to_wgs84(ORIGIN_E + gps_xy[:, 0], ORIGIN_N + gps_xy[:, 1], CRS)
+    track = track_from_wgs84(t0 + gps_t, lat, lon, crs=CRS)
+
+    with RecordingWriter(path, sensor_size=route.sensor_size, source_format="synth-tiny", codec="lzf",
+                         overwrite=True) as writer:
+        from evprep.events import EventChunk
+
+        writer.add_events(EventChunk.from_arrays(np.concatenate(xs), np.concatenate(ys), np.concatenate(ts),
+                                                 np.concatenate(ps)))
+        if frames:
+            frame_t = np.arange(0, int(duration_s * 1e6), int(1e6 / route.frame_hz), dtype=np.int64)
+            images = np.empty((len(frame_t), height, width), np.uint8)
+            for i, ft in enumerate(frame_t):
+                here = np.mod(np.interp(ft, t_steps, s), route.length_m)
+                rel = np.mod(stripes - here + half_view, route.length_m)
+                img = np.full((height, width), 90, np.uint8)
+                for j in np.flatnonzero(rel < 2 * half_view):
+                    img[top[j] : bottom[j], int(rel[j] / M_PER_PX)] = 220 if polarity[j] else 20
+                images[i] = img
+            writer.add_frames(t0 + frame_t, images)
+        writer.set_poses(track)
+        writer.commit()
+    return path
+
+
+def make_tiny_dataset(
+    directory: Path, *, seed: int = 0, frames: bool = True, traversals: int = 2, laps: float = 1.0,
+    route: TinyRoute | None = None, overwrite: bool = True,
+) -> Path:
+    """Recordings in ``directory/recordings``, shards in ``directory/shards`` (returned).
+
+    Defaults: 2 traversals of a 300 m loop, 100 ms bins → about 600 bins, about 1,200 events per bin,
+    train and test splits with database bins and queries (most with positives), several shards per split.
+    """
+    from evprep.dataset import build_split
+    from evprep.split_config import build_config
+
+    route = route or TinyRoute()
+    directory = Path(directory)
+    rec_dir = directory / "recordings"
+    rec_dir.mkdir(parents=True, exist_ok=True)
+    paths = [write_traversal(rec_dir / f"trav{k}.h5", route, seed=seed, traversal=k, laps=laps, frames=frames)
+             for k in range(traversals)]
+    cfg = build_config(
+        window="time:100ms", min_events=10, cell_m=30.0, test_fraction=0.3, lambda_m=10.0, delta_m=25.0, phi_m=20.0,
+        random_negatives=20, hard_negatives=5, seed=seed, shard_bins=128, frames=frames,
+    )
+    out = directory / "shards"
+    build_split(paths, out, cfg, overwrite=overwrite, progress=False)
+    return out

@@ -1,0 +1,148 @@
+"""Evaluation: descriptors of database and queries, faiss kNN, Recall@N within φ (training.md §7).
+
+A query is correct at N when any of its N nearest database bins (descriptor space) lies within φ metres of
+it. Queries with no database bin within φ cannot be correct: with ``no_positive = "keep"`` (default, as
+Nanne's NetVLAD code and the paper, which reports over all queries) they stay in the denominator as misses;
+with ``"drop"`` they are left out. Their number is always reported."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from evvpr.data import IndexSubset, ShardDataset, collate_samples
+from evvpr.mining import neighbours_within
+
+
+def rank_database(query_desc: np.ndarray, db_desc: np.ndarray, k: int) -> np.ndarray:
+    """(Q, k) database positions, nearest first (faiss exact L2). Equal distances are ordered by database
+    position so that ties give the same answer on every machine."""
+    import faiss
+
+    k = min(k, len(db_desc))
+    if k == 0 or len(query_desc) == 0:
+        return np.empty((len(query_desc), k), dtype=np.int64)
+    index = faiss.IndexFlatL2(db_desc.shape[1])
+    index.add(np.ascontiguousarray(db_desc, dtype=np.float32))
+    # ask for a few more than k, so ties at the k-th place can be re-ordered by position
+    extra = min(len(db_desc), k + 8)
+    dist, idx = index.search(np.ascontiguousarray(query_desc, dtype=np.float32), extra)
+    order = np.lexsort((idx, np.round(dist, 5)), axis=1)
+    return np.take_along_axis(idx, order, axis=1)[:, :k].astype(np.int64)
+
+
+def recall_at_n(ranked: np.ndarray, true_positives: Sequence[np.ndarray], ns: Sequence[int],
+                no_positive: str = "keep") -> tuple[dict[int, float], int]:
+    """Recall@N per N (fractions in [0, 1]) and the number of queries without any true positive.
+
+    ``ranked`` (Q, ≥max N) database positions nearest first; ``true_positives[q]`` the positions within φ."""
+    n_queries = len(true_positives)
+    hit_rank = np.full(n_queries, np.iinfo(np.int64).max, dtype=np.int64)
+    without = 0
+    for q, positives in enumerate(true_positives):
+        if len(positives) == 0:
+            without += 1
+            continue
+        hits = np.flatnonzero(np.isin(ranked[q], positives))
+        if len(hits):
+            hit_rank[q] = hits[0]
+    has = np.array([len(p) > 0 for p in true_positives], dtype=bool)
+    denominator = n_queries if no_positive == "keep" else int(has.sum())
+    recalls = {int(n): (float(np.sum(hit_rank < n)) / denominator if denominator else float("nan")) for n in ns}
+    return recalls, without
+
+
+@torch.no_grad()
+def compute_descriptors(model: torch.nn.Module, dataset: ShardDataset, rows: np.ndarray, *, batch_size: int,
+                        device: torch.device, num_workers: int = 0, progress: bool = False, desc: str = "descriptors",
+                        amp: bool = False) -> np.ndarray:
+    """(len(rows), dim) float32 descriptors of the given shard rows, in order, with the model in eval mode."""
+    was_training = model.training
+    model.eval()
+    loader = DataLoader(IndexSubset(dataset, rows), batch_size=batch_size, shuffle=False, num_workers=num_workers,
+                        collate_fn=collate_samples)
+    out: list[np.ndarray] = []
+    for batch in tqdm(loader, desc=desc, disable=not progress, leave=False, unit="batch"):
+        with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=amp and device.type == "cuda"):
+            out.append(model(batch.to(device)).float().cpu().numpy())
+    model.train(was_training)
+    if not out:
+        return np.empty((0, 0), dtype=np.float32)
+    return np.concatenate(out).astype(np.float32, copy=False)
+
+
+@dataclass(frozen=True)
+class RecallTable:
+    """Rows: one per query recording plus ``all``; columns recording, queries, without_positive, R@N..."""
+
+    table: pd.DataFrame
+    phi_m: float
+    no_positive: str
+
+    def to_json(self) -> dict:
+        return {"phi_m": self.phi_m, "no_positive": self.no_positive,
+                "note": "queries without a database bin within phi are kept as misses" if self.no_positive == "keep"
+                else "queries without a database bin within phi are left out",
+                "rows": self.table.to_dict(orient="records")}
+
+
+def recall_table(query_desc: np.ndarray, db_desc: np.ndarray, query_xy: np.ndarray, db_xy: np.ndarray,
+                 query_recordings: Sequence[str], phi_m: float, ns: Sequence[int], no_positive: str) -> RecallTable:
+    """Recall@N overall and per query recording against the whole database."""
+    ranked = rank_database(query_desc, db_desc, max(ns))
+    true_positives = neighbours_within(query_xy, db_xy, phi_m)
+    recordings = np.asarray(query_recordings, dtype=object)
+    rows = []
+    for name in [*sorted(set(recordings.tolist())), "all"]:
+        mask = np.ones(len(recordings), dtype=bool) if name == "all" else recordings == name
+        picked = np.flatnonzero(mask)
+        recalls, without = recall_at_n(ranked[picked], [true_positives[i] for i in picked], ns, no_positive)
+        row = {"recording": name, "queries": int(mask.sum()), "without_positive": without}
+        row.update({f"R@{n}": 100.0 * r for n, r in recalls.items()})
+        rows.append(row)
+    return RecallTable(pd.DataFrame(rows), float(phi_m), no_positive)
+
+
+def write_recalls(result: RecallTable, out_dir: Path) -> list[Path]:
+    """recalls.csv, recalls.json and recall_at_n.png in ``out_dir`` (each written to a temporary name, renamed)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    csv_path, json_path, png_path = out_dir / "recalls.csv", out_dir / "recalls.json", out_dir / "recall_at_n.png"
+    tmp = csv_path.with_suffix(".csv.partial")
+    result.table.to_csv(tmp, index=False, float_format="%.2f")
+    os.replace(tmp, csv_path)
+    tmp = json_path.with_suffix(".json.partial")
+    tmp.write_text(json.dumps(result.to_json(), indent=2), encoding="utf-8")
+    os.replace(tmp, json_path)
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    cols = [c for c in result.table.columns if c.startswith("R@")]
+    ns = [int(c[2:]) for c in cols]
+    for _, row in result.table.iterrows():
+        ax.plot(ns, [row[c] for c in cols], marker="o", label=str(row["recording"]),
+                linewidth=2.5 if row["recording"] == "all" else 1.2)
+    ax.set_xlabel("N")
+    ax.set_ylabel(f"Recall@N (%), φ = {result.phi_m:g} m")
+    ax.set_xticks(ns)
+    ax.set_ylim(0, 100)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    tmp = png_path.with_suffix(".partial.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    os.replace(tmp, png_path)
+    return [csv_path, json_path, png_path]

@@ -1,0 +1,32 @@
+"""EventVPRNet: representation → crop/resize → cropped backbone → NetVLAD → global descriptor."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from evvpr.batch import EventBatch
+from evvpr.config import ModelConfig
+from evvpr.models.backbones import build_backbone
+from evvpr.models.netvlad import NetVLAD
+from evvpr.representations import InputTransform, build_representation
+
+
+class EventVPRNet(nn.Module):
+    def __init__(self, config: ModelConfig, sensor_size: tuple[int, int], *, est_init_steps: int = 1000):
+        super().__init__()
+        self.representation = build_representation(config, sensor_size, init_steps=est_init_steps)
+        self.input_transform = InputTransform(config, sensor_size)
+        self.backbone, dim = build_backbone(config.backbone, self.representation.out_channels, config.weights)
+        self.netvlad = NetVLAD(config.clusters, dim)
+
+    @property
+    def descriptor_dim(self) -> int:
+        return self.netvlad.out_dim
+
+    def local_features(self, batch: EventBatch) -> torch.Tensor:
+        """(B, D, h, w) backbone features (what NetVLAD aggregates; used for its k-means initialisation)."""
+        return self.backbone(self.input_transform(self.representation(batch)))
+
+    def forward(self, batch: EventBatch) -> torch.Tensor:
+        return self.netvlad(self.local_features(batch))

@@ -1,0 +1,77 @@
+"""Event representations (DESIGN §6) and the crop/resize applied to their output."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from evvpr.config import ModelConfig, parse_size
+from evvpr.representations.est import EST
+from evvpr.representations.fixed import EventFrame, EventVoxelGrid, FixedEST, FourChannel
+from evvpr.representations.frames import Frames
+
+
+def build_representation(config: ModelConfig, sensor_size: tuple[int, int], *, init_steps: int = 1000) -> nn.Module:
+    """The representation module named by ``config.representation``; it has an ``out_channels`` attribute."""
+    name = config.representation
+    if name == "est":
+        return EST(sensor_size, config.channels, kernel=config.est_kernel, table_resolution=config.est_table_size,
+                   init_steps=init_steps)
+    if name == "est-fixed":
+        return FixedEST(sensor_size, config.channels)
+    if name == "evg":
+        return EventVoxelGrid(sensor_size, config.channels)
+    if name == "ef":
+        return EventFrame(sensor_size)
+    if name == "4ch":
+        return FourChannel(sensor_size)
+    if name == "frames":
+        return Frames(sensor_size)
+    raise ValueError(f"unknown representation {name!r}")
+
+
+class InputTransform(nn.Module):
+    """Centre crop then resize of the (B, C, H, W) representation.
+
+    ``reference`` reproduces the EST reference: crop the centred square of the shorter side (260×346 →
+    260×260), then nearest-neighbour resize to 224×224 [ref]."""
+
+    def __init__(self, config: ModelConfig, sensor_size: tuple[int, int]):
+        super().__init__()
+        width, height = sensor_size
+        if config.input == "reference":
+            side = min(width, height)
+            self.crop: tuple[int, int] | None = (side, side)
+            self.resize: tuple[int, int] | None = (224, 224)
+            self.mode = "nearest"
+        else:
+            if config.crop == "center-square":
+                side = min(width, height)
+                self.crop = (side, side)
+            else:
+                self.crop = parse_size(config.crop, "model.crop")
+            self.resize = parse_size(config.resize, "model.resize")
+            self.mode = config.resize_mode
+        if self.crop is not None and (self.crop[0] > height or self.crop[1] > width):
+            from evprep.errors import ConfigError
+
+            raise ConfigError(f"crop {self.crop[0]}x{self.crop[1]} is larger than the sensor {height}x{width}",
+                              where="model.crop")
+
+    def forward(self, grid: torch.Tensor) -> torch.Tensor:
+        if self.crop is not None:
+            ch, cw = self.crop
+            top = (grid.shape[-2] - ch) // 2
+            left = (grid.shape[-1] - cw) // 2
+            grid = grid[..., top:top + ch, left:left + cw]
+        if self.resize is not None and tuple(grid.shape[-2:]) != self.resize:
+            if self.mode == "nearest":
+                grid = F.interpolate(grid, size=self.resize, mode="nearest")
+            else:
+                grid = F.interpolate(grid, size=self.resize, mode="bilinear", align_corners=False)
+        return grid
+
+
+__all__ = ["EST", "EventFrame", "EventVoxelGrid", "FixedEST", "FourChannel", "Frames", "InputTransform",
+           "build_representation"]

@@ -1,0 +1,99 @@
+"""The learnable EST voxel grid (Gehrig et al. 2019; the paper's event representation).
+
+Each event (x, y, t, p), t ∈ [0, 1] inside its bin, adds t · k(t − c/(C−1)) to time channel c of its
+polarity plane, where k is an MLP 1 → 30 → 30 → 1 with LeakyReLU(0.1), initialised by regression onto the
+trilinear kernel [ref]. Output (B, 2C, H, W): the first C channels OFF, the last C ON [ref].
+
+Two formulations of the same function:
+
+- ``direct`` runs the MLP once per event and channel (N·C evaluations), as the reference does;
+- ``table`` (default) runs the MLP on a dense grid of s over [−1, 1] with spacing h = 1/((C−1)·R) and
+  interpolates linearly. Because every channel offset c/(C−1) is a multiple of h, an event's fractional
+  table position is the same in every channel: one floor per event, then C gathers. Gradients reach the
+  MLP through the table entries. The MLP is piecewise linear (LeakyReLU), so the interpolation is exact
+  except in the table cells that contain one of its kinks; tests bound the difference.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from evvpr.batch import EventBatch
+from evvpr.representations.grid import new_grid, split_events, trilinear_kernel
+
+
+class KernelMLP(nn.Module):
+    """k: R → R, 1 → 30 → 30 → 1, LeakyReLU(0.1) [paper: 2 hidden layers of 30; ref: activation]."""
+
+    def __init__(self, hidden: int = 30, slope: float = 0.1):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(1, hidden), nn.LeakyReLU(slope), nn.Linear(hidden, hidden), nn.LeakyReLU(slope),
+            nn.Linear(hidden, 1),
+        )
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        return self.net(s.unsqueeze(-1)).squeeze(-1)
+
+
+def fit_trilinear(mlp: KernelMLP, channels: int, *, steps: int = 1000, points: int = 2000, seed: int = 0) -> float:
+    """Regress the MLP onto the trilinear kernel over [−1, 1] (Adam, 1e-2) [ref]; returns the final MSE.
+
+    The sample points come from a private generator so that the fit does not consume the global RNG
+    beyond the MLP's own initialisation."""
+    generator = torch.Generator().manual_seed(seed)
+    device = next(mlp.parameters()).device
+    optimiser = torch.optim.Adam(mlp.parameters(), lr=1e-2)
+    loss = torch.tensor(0.0)
+    with torch.enable_grad():
+        for _ in range(steps):
+            s = (torch.rand(points, generator=generator) * 2 - 1).to(device)
+            loss = torch.mean((mlp(s) - trilinear_kernel(s, channels)) ** 2)
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            optimiser.step()
+    return float(loss.detach())
+
+
+class EST(nn.Module):
+    def __init__(self, sensor_size: tuple[int, int], channels: int = 9, *, kernel: str = "table",
+                 table_resolution: int = 64, learnable: bool = True, init_steps: int = 1000):
+        super().__init__()
+        if kernel not in ("table", "direct"):
+            raise ValueError(f"kernel must be 'table' or 'direct', got {kernel!r}")
+        self.width, self.height = sensor_size
+        self.channels = channels
+        self.kernel = kernel
+        self.resolution = table_resolution
+        self.out_channels = 2 * channels
+        self.mlp = KernelMLP()
+        if init_steps:
+            fit_trilinear(self.mlp, channels, steps=init_steps)
+        self.mlp.requires_grad_(learnable)
+        steps = 2 * (channels - 1) * table_resolution
+        self.register_buffer("table_s", torch.linspace(-1.0, 1.0, steps + 1), persistent=False)
+
+    def forward(self, batch: EventBatch) -> torch.Tensor:
+        x, y, t, p, b = split_events(batch.events)
+        c_count, h, w = self.channels, self.height, self.width
+        grid = new_grid(batch.batch_size, 2 * c_count, h, w, batch.events)
+        # flat index of channel 0; channel c adds c·H·W (layout (B, 2, C, H, W), OFF plane first)
+        base = x + w * y + (w * h * c_count) * p + (w * h * c_count * 2) * b
+        t = t.float()
+        if self.kernel == "direct":
+            for c in range(c_count):
+                values = t * self.mlp(t - c / (c_count - 1))
+                grid.index_add_(0, base + w * h * c, values)
+        else:
+            table = self.mlp(self.table_s)
+            step = (c_count - 1) * self.resolution  # table cells per unit of s
+            u = (t + 1.0) * step  # table position of s = t (channel 0)
+            lo = torch.clamp(u.floor(), max=table.numel() - 2)
+            frac = u - lo
+            lo = lo.long()
+            for c in range(c_count):
+                i = lo - c * self.resolution
+                values = t * torch.lerp(table[i], table[i + 1], frac)
+                grid.index_add_(0, base + w * h * c, values)
+        return grid.view(batch.batch_size, 2 * c_count, h, w)

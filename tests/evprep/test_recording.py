@@ -1,0 +1,122 @@
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from evprep.errors import EvprepError, FormatError
+from evprep.events import EventChunk, ms_to_idx
+from evprep.geo import track_from_wgs84
+from evprep.recording import CODECS, FORMAT_NAME, Recording, RecordingWriter, partial_path
+
+T0 = 1_600_000_000_000_500
+
+
+def events(n=5000, seed=0):
+    rng = np.random.default_rng(seed)
+    t = np.sort(T0 + rng.integers(0, 3_000_000, n)).astype(np.int64)
+    return EventChunk.from_arrays(rng.integers(0, 346, n), rng.integers(0, 260, n), t, rng.integers(0, 2, n))
+
+
+def track():
+    t = np.array([T0 - 1000, T0 + 1_000_000, T0 + 3_000_000])
+    return track_from_wgs84(t, np.array([51.752, 51.7525, 51.753]), np.array([-1.258, -1.258, -1.2575]))
+
+
+def write(path, ev, codec="blosc-lz4", frames=True):
+    with RecordingWriter(path, sensor_size=(346, 260), source_format="test", codec=codec) as w:
+        for lo in range(0, len(ev), 1234):  # many small appends
+            w.add_events(ev[lo : lo + 1234])
+        if frames:
+            w.add_frames(np.array([T0, T0 + 50_000]), np.full((2, 260, 346), 7, np.uint8))
+        w.set_poses(track())
+        w.add_counts({"gps_fixes_invalid": 2})
+        w.add_counts({"gps_fixes_invalid": 1, "other": 0})
+        w.commit()
+    return path
+
+
+@pytest.mark.parametrize("codec", sorted(CODECS))
+def test_round_trip_in_the_dsec_layout(tmp_path, codec):
+    ev = events()
+    path = write(tmp_path / "r.h5", ev, codec=codec)
+    with h5py.File(path) as h5:
+        assert h5.attrs["format"] == FORMAT_NAME and h5.attrs["compression"] == codec
+        assert h5["events/x"].dtype == np.uint16 and h5["events/t"].dtype == np.int64
+        assert h5["events/p"].dtype == np.uint8 and h5["t_offset"][()] == ev.t[0]
+        assert np.array_equal(h5["ms_to_idx"][:], ms_to_idx(ev.t - ev.t[0]))
+        assert h5["ms_to_idx"].dtype == np.uint64
+    with Recording(path) as rec:
+        back = EventChunk.concatenate(rec.iter_events(chunk=777))
+        for name in "xytp":
+            assert np.array_equal(getattr(back, name), getattr(ev, name))
+        assert rec.sensor_size == (346, 260) and rec.crs == "EPSG:32630"
+        assert rec.counts == {"gps_fixes_invalid": 3, "other": 0}
+        assert rec.n_frames == 2 and rec.frame(1)[0, 0] == 7
+        assert np.array_equal(rec.poses().lat, track().lat)
+
+
+def test_events_between_matches_a_plain_mask(tmp_path):
+    ev = events(20_000)
+    with Recording(write(tmp_path / "r.h5", ev)) as rec:
+        for t0, t1 in ((T0, T0 + 1), (T0 + 123_456, T0 + 1_234_567), (T0 - 10**9, T0 + 10**10), (T0 + 5, T0 + 5)):
+            got = rec.events_between(t0, t1)
+            mask = (ev.t >= t0) & (ev.t < t1)
+            assert np.array_equal(got.t, ev.t[mask]) and np.array_equal(got.x, ev.x[mask])
+
+
+def test_a_failed_write_leaves_nothing(tmp_path):
+    out = tmp_path / "r.h5"
+    with pytest.raises(RuntimeError), RecordingWriter(out, sensor_size=(346, 260), source_format="t") as w:
+        w.add_events(events())
+        raise RuntimeError("interrupted")
+    assert not out.exists() and not partial_path(out).exists()
+
+
+def test_a_stale_partial_file_is_replaced(tmp_path):
+    out = tmp_path / "r.h5"
+    partial_path(out).write_bytes(b"half a file from a killed run")
+    write(out, events())
+    assert out.exists() and not partial_path(out).exists()
+
+
+def test_existing_output_is_refused_without_overwrite(tmp_path):
+    out = write(tmp_path / "r.h5", events())
+    with pytest.raises(EvprepError, match=r"r\.h5: output exists \(use --overwrite to replace it\)"):
+        RecordingWriter(out, sensor_size=(346, 260), source_format="t")
+
+
+def test_events_must_be_appended_in_time_order(tmp_path):
+    ev = events()
+    with RecordingWriter(tmp_path / "r.h5", sensor_size=(346, 260), source_format="t") as w:
+        w.add_events(ev[100:])
+        with pytest.raises(ValueError, match="time order"):
+            w.add_events(ev[:100])
+
+
+def test_reader_rejects_what_is_not_a_recording(tmp_path):
+    (tmp_path / "text.h5").write_text("hello")
+    with pytest.raises(FormatError, match=r"text\.h5: not an HDF5 file"):
+        Recording(tmp_path / "text.h5")
+    with h5py.File(tmp_path / "other.h5", "w") as h5:
+        h5.attrs["format"] = "something"
+    with pytest.raises(FormatError, match="not an evprep recording"):
+        Recording(tmp_path / "other.h5")
+    path = write(tmp_path / "r.h5", events())
+    with h5py.File(path, "a") as h5:
+        del h5["poses/t"]
+    with pytest.raises(FormatError, match="missing datasets poses/t"):
+        Recording(path)
+    with pytest.raises(EvprepError, match="no such file"):
+        Recording(tmp_path / "absent.h5")
+
+
+def test_source_files_are_recorded_with_sizes(tmp_path):
+    src = tmp_path / "raw.bag"
+    src.write_bytes(b"x" * 10)
+    with RecordingWriter(tmp_path / "r.h5", sensor_size=(4, 4), source_format="t", source_files=[src]) as w:
+        w.add_events(EventChunk.from_arrays([1], [1], [5], [1]))
+        w.set_poses(track())
+        w.commit()
+    with Recording(tmp_path / "r.h5") as rec:
+        assert json.loads(rec.attrs["source_files"]) == [{"name": "raw.bag", "size": 10}]
