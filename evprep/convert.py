@@ -134,6 +134,6 @@ def _check_overlap(pose_t: np.ndarray, span: tuple[int, int], where: Path | None
 
 def _fmt_range(t0: int, t1: int) -> str:
     fmt = "%Y-%m-%d %H:%M:%S.%f"
-    a = dt.datetime.fromtimestamp(int(t0) / 1e6, tz=dt.timezone.utc).strftime(fmt)[:-3]
-    b = dt.datetime.fromtimestamp(int(t1) / 1e6, tz=dt.timezone.utc).strftime(fmt)[:-3]
+    a = dt.datetime.fromtimestamp(int(t0) / 1e6, tz=dt.UTC).strftime(fmt)[:-3]
+    b = dt.datetime.fromtimestamp(int(t1) / 1e6, tz=dt.UTC).strftime(fmt)[:-3]
     return f"{a} to {b} UTC"

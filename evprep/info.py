@@ -39,7 +39,7 @@ def recording_summary(path: Path) -> dict[str, Any]:
 
 
 def format_summary(s: dict[str, Any]) -> list[str]:
-    start = dt.datetime.fromtimestamp(s["start_us"] / 1e6, tz=dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC")
+    start = dt.datetime.fromtimestamp(s["start_us"] / 1e6, tz=dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
     skipped = {k: v for k, v in sorted(s["counts"].items()) if v}
     width, height = s["sensor_size"]
     lines = [

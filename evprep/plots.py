@@ -14,10 +14,10 @@ import matplotlib
 
 matplotlib.use("Agg")  # files only; never a window (and no display on servers)
 
-import matplotlib.pyplot as plt  # noqa: E402
-import pandas as pd  # noqa: E402
-from matplotlib.collections import PatchCollection  # noqa: E402
-from matplotlib.patches import Rectangle  # noqa: E402
+import matplotlib.pyplot as plt
+import pandas as pd
+from matplotlib.collections import PatchCollection
+from matplotlib.patches import Rectangle
 
 MARKERS = ("o", "s", "^", "v", "D", "P", "X", "<", ">", "*", "h", "p")
 COLOURS = {("train", 0): "#1f77b4", ("train", 1): "#17becf", ("test", 0): "#d62728", ("test", 1): "#ff9896"}
@@ -54,6 +54,7 @@ def plot_split(manifest: dict[str, Any], bins: pd.DataFrame, output: str | os.Pa
                            f"min train-test distance {g['min_train_test_distance_m']:.1f} m"), fontsize=10)
     ax.set_xlabel(f"easting (m, {manifest['crs']})")
     ax.set_ylabel("northing (m)")
+    ax.ticklabel_format(useOffset=False, style="plain")
     ax.set_aspect("equal", adjustable="datalim")
     ax.autoscale_view()
     ax.legend(loc="best", fontsize=8, markerscale=1.0, framealpha=0.9)

@@ -130,7 +130,7 @@ class ShardWriter:
     def add_bin(
         self,
         *,
-        id: int,  # noqa: A002 - the column's name
+        id: int,
         recording: str,
         role: int,
         has_positive: bool,

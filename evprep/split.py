@@ -42,7 +42,7 @@ def choose_test_cells(cells: np.ndarray, test_fraction: float, seed: int) -> tup
 
     Raises :class:`SplitError` when fewer than two cells hold bins (no split is possible).
     """
-    unique, inverse, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
+    unique, counts = np.unique(cells, axis=0, return_counts=True)
     if len(unique) < 2:
         raise SplitError(
             f"all {len(cells)} bins fall into {len(unique)} cell(s): no train/test split is possible "

@@ -14,10 +14,11 @@ import json
 import math
 import os
 import re
-import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, NamedTuple
+
+import tomllib
 
 from evprep.errors import ConfigError
 

@@ -1,16 +1,151 @@
-"""The ``evvpr`` command line (training and evaluation arrive with the trainer)."""
+"""The ``evvpr`` command line: train, eval, embed (thin commands over the library)."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import click
 
+from evprep.cli_common import ErrorReportingGroup, quiet_option
 from evvpr import __version__
 
+device_option = click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True,
+                             help="Where the network runs (under torchrun: one process per GPU).")
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+
+def _shard_dir(path: Path) -> Path:
+    from evprep.errors import ShardError
+
+    if not path.is_dir():
+        raise ShardError("no such shard directory", path=path)
+    return path
+
+
+def _torch_device(name: str):  # -> torch.device
+    import torch
+
+    from evprep.errors import ConfigError
+
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("--device cuda, but torch sees no CUDA device")
+    return torch.device(name)
+
+
+@click.group(cls=ErrorReportingGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="evvpr")
 def main() -> None:
     """Train and evaluate Event-VPR on evprep shard directories."""
+
+
+@main.command()
+@click.argument("shards", type=click.Path(path_type=Path))
+@click.option("--out", "run_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Run directory (config.toml, metrics.csv, last.pt, best.pt).")
+@click.option("--config", "config_file", type=click.Path(dir_okay=False, path_type=Path),
+              help="TOML configuration (e.g. pipelines/event_vpr.toml).")
+@click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE",
+              help="Override one configuration value (repeatable), e.g. --set train.lr=1e-5.")
+@click.option("--resume", is_flag=True, help="Continue the run in --out from its last.pt.")
+@device_option
+@quiet_option
+def train(shards: Path, run_dir: Path, config_file: Path | None, overrides: tuple[str, ...], resume: bool,
+          device: str, quiet: bool) -> None:
+    """Train Event-VPR on the train split of SHARDS."""
+    from evprep.errors import ConfigError
+    from evvpr.config import load_config
+
+    if resume and config_file is not None:
+        raise ConfigError("--config cannot be combined with --resume: a resumed run keeps its own configuration "
+                          "(only train.epochs and train.max_steps may be changed with --set)")
+    config = load_config(config_file, overrides)
+    if resume:
+        allowed = {"train.epochs", "train.max_steps"}
+        bad = [o.split("=", 1)[0] for o in overrides if o.split("=", 1)[0].strip() not in allowed]
+        if bad:
+            raise ConfigError(f"--resume keeps the run's configuration; only train.epochs and train.max_steps "
+                              f"may be changed, not {bad[0]}")
+    from evvpr.train import fit
+
+    shard_dir = _shard_dir(shards)
+    result = fit(shard_dir, run_dir, config, resume=resume, device_name=device, progress=not quiet,
+                 log=click.echo)
+    best = f", best val R@5 {result.best_r5:.2f}" if result.best_r5 >= 0 else ""
+    click.echo(f"{result.run_dir}: {result.steps} steps, {result.epochs_done} epochs{best} ({result.stop_reason})")
+
+
+@main.command("eval")
+@click.argument("run", type=click.Path(path_type=Path))
+@click.argument("shards", type=click.Path(path_type=Path))
+@click.option("--split", type=click.Choice(["test", "train"]), default="test", show_default=True)
+@click.option("-o", "--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
+              help="Folder for recalls.csv, recalls.json, recall_at_n.png (default RUN/eval-SPLIT).")
+@click.option("--phi", type=float, help="True-positive radius φ in metres (default: the run's, from the manifest).")
+@click.option("--no-positive", type=click.Choice(["keep", "drop"]),
+              help="Queries without a database bin within φ: keep as misses or drop (default: the run's).")
+@click.option("--batch-size", type=click.IntRange(min=1), help="Bins per forward pass.")
+@device_option
+@quiet_option
+def eval_cmd(run: Path, shards: Path, split: str, out_dir: Path | None, phi: float | None, no_positive: str | None,
+             batch_size: int | None, device: str, quiet: bool) -> None:
+    """Recall@N of a trained run (RUN directory or checkpoint file) on a split of SHARDS."""
+    from evprep.errors import ConfigError
+    from evprep.shards import ShardSet
+    from evvpr.evaluate import evaluate_shards, load_model, write_recalls
+
+    torch_device = _torch_device(device)
+    shard_set = ShardSet(_shard_dir(shards))
+    model, config, ckpt = load_model(run, shard_set.sensor_size, torch_device)
+    phi_m = phi if phi is not None else config.eval.phi_m
+    if phi_m is None:
+        phi_m = float(shard_set.thresholds["phi_m"])
+    if phi_m <= 0:
+        raise ConfigError(f"--phi must be positive, got {phi_m}")
+    result = evaluate_shards(model, shard_set, split, phi_m=phi_m, ns=config.eval.recall_n,
+                             no_positive=no_positive or config.eval.no_positive,
+                             batch_size=batch_size or config.eval.batch_size, device=torch_device,
+                             frames=config.model.representation == "frames", progress=not quiet)
+    if out_dir is None:
+        out_dir = (run if run.is_dir() else ckpt.parent) / f"eval-{split}"
+    write_recalls(result, out_dir)
+    click.echo(result.table.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
+    overall = result.table[result.table["recording"] == "all"].iloc[0]
+    handling = "counted as misses" if result.no_positive == "keep" else "left out"
+    click.echo(f"{ckpt} on {split}: {int(overall['queries'])} queries, {int(overall['without_positive'])} without a "
+               f"database bin within {phi_m:g} m ({handling}); wrote {out_dir}")
+
+
+@main.command()
+@click.argument("run", type=click.Path(path_type=Path))
+@click.argument("shards", type=click.Path(path_type=Path))
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="HDF5 file to write (descriptors.h5).")
+@click.option("--split", type=click.Choice(["all", "train", "test"]), default="all", show_default=True)
+@click.option("--batch-size", type=click.IntRange(min=1), help="Bins per forward pass.")
+@click.option("--overwrite", is_flag=True, help="Replace the output if it exists.")
+@device_option
+@quiet_option
+def embed(run: Path, shards: Path, output: Path, split: str, batch_size: int | None, overwrite: bool, device: str,
+          quiet: bool) -> None:
+    """Descriptors of every bin of SHARDS (with ids, positions, roles) for other tools."""
+    from evprep.errors import ConfigError
+    from evprep.shards import ShardSet
+    from evvpr.config import to_toml
+    from evvpr.data import ShardDataset
+    from evvpr.evaluate import compute_descriptors, load_model, split_rows, write_embeddings
+
+    if output.exists() and not overwrite:
+        raise ConfigError("output exists; pass --overwrite to replace it", path=output)
+    torch_device = _torch_device(device)
+    shard_set = ShardSet(_shard_dir(shards))
+    model, config, ckpt = load_model(run, shard_set.sensor_size, torch_device)
+    rows = split_rows(shard_set.bins, split)
+    dataset = ShardDataset(shard_set, frames=config.model.representation == "frames")
+    descriptors = compute_descriptors(model, dataset, rows, batch_size=batch_size or config.eval.batch_size,
+                                      device=torch_device, progress=not quiet, desc="descriptors")
+    write_embeddings(output, descriptors, shard_set.bins.iloc[rows], checkpoint=ckpt, crs=shard_set.crs,
+                     config_toml=to_toml(config))
+    click.echo(f"{output}: {len(rows)} descriptors of dimension {descriptors.shape[1] if len(rows) else 0} "
+               f"({split} split{'s' if split == 'all' else ''}) from {ckpt}")
 
 
 if __name__ == "__main__":

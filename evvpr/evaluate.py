@@ -146,3 +146,74 @@ def write_recalls(result: RecallTable, out_dir: Path) -> list[Path]:
     plt.close(fig)
     os.replace(tmp, png_path)
     return [csv_path, json_path, png_path]
+
+
+# -- checkpoints → results ---------------------------------------------------------------------------
+def load_model(run_or_ckpt: Path, sensor_size: tuple[int, int], device: torch.device):  # -> (EventVPRNet, Config, Path)
+    """The network of a run directory (best.pt, else last.pt) or a checkpoint file, in eval mode."""
+    from evprep.errors import ConfigError
+    from evvpr.checkpoint import checkpoint_config, find_checkpoint, load_checkpoint
+    from evvpr.models import EventVPRNet
+
+    path = find_checkpoint(Path(run_or_ckpt))
+    payload = load_checkpoint(path)
+    config = checkpoint_config(payload)
+    saved_size = tuple(int(v) for v in payload["sensor_size"])
+    if saved_size != tuple(sensor_size):
+        raise ConfigError(f"the model was trained for a {saved_size[0]}x{saved_size[1]} sensor, the shards are "
+                          f"{sensor_size[0]}x{sensor_size[1]}", path=path)
+    model = EventVPRNet(config.model, sensor_size, est_init_steps=0)
+    model.load_state_dict(payload["model"])
+    return model.to(device).eval(), config, path
+
+
+def split_rows(bins: pd.DataFrame, split: str, role: int | None = None) -> np.ndarray:
+    mask = np.ones(len(bins), dtype=bool) if split == "all" else (bins["split"] == split).to_numpy()
+    if role is not None:
+        mask &= (bins["role"] == role).to_numpy()
+    return np.flatnonzero(mask)
+
+
+def evaluate_shards(model: torch.nn.Module, shards, split: str, *, phi_m: float, ns: Sequence[int],
+                    no_positive: str, batch_size: int, device: torch.device, frames: bool = False,
+                    progress: bool = False) -> RecallTable:
+    """Recall@N of the split's queries against the split's database."""
+    from evprep.errors import ShardError
+
+    bins = shards.bins
+    db_rows, q_rows = split_rows(bins, split, 0), split_rows(bins, split, 1)
+    if len(db_rows) == 0 or len(q_rows) == 0:
+        raise ShardError(f"the {split} split has {len(db_rows)} database and {len(q_rows)} query bins; "
+                         "evaluation needs both", path=shards.directory)
+    dataset = ShardDataset(shards, frames=frames)
+    db = compute_descriptors(model, dataset, db_rows, batch_size=batch_size, device=device, progress=progress,
+                             desc="database")
+    queries = compute_descriptors(model, dataset, q_rows, batch_size=batch_size, device=device, progress=progress,
+                                  desc="queries")
+    xy = bins[["easting", "northing"]].to_numpy(dtype=np.float64)
+    return recall_table(queries, db, xy[q_rows], xy[db_rows], bins["recording"].to_numpy()[q_rows], phi_m, ns,
+                        no_positive)
+
+
+def write_embeddings(path: Path, descriptors: np.ndarray, bins: pd.DataFrame, *, checkpoint: Path, crs: str,
+                     config_toml: str) -> Path:
+    """descriptors.h5: ``descriptors`` (n, dim) float32 with the bins' id, split, role, recording, t_start,
+    t_end, easting, northing, lat, lon (one row each); written to a temporary name, then renamed."""
+    import h5py
+
+    tmp = path.with_name(path.name + ".partial")
+    string = h5py.string_dtype()
+    with h5py.File(tmp, "w") as h5:
+        h5.attrs["format"] = "evvpr.descriptors"
+        h5.attrs["checkpoint"] = str(checkpoint)
+        h5.attrs["crs"] = crs
+        h5.attrs["config"] = config_toml
+        h5.create_dataset("descriptors", data=descriptors.astype(np.float32), chunks=True)
+        for col in ("id", "role", "t_start", "t_end"):
+            h5.create_dataset(col, data=bins[col].to_numpy(dtype=np.int64))
+        for col in ("easting", "northing", "lat", "lon"):
+            h5.create_dataset(col, data=bins[col].to_numpy(dtype=np.float64))
+        for col in ("split", "recording"):
+            h5.create_dataset(col, data=bins[col].astype(str).to_numpy().astype(object), dtype=string)
+    os.replace(tmp, path)
+    return path

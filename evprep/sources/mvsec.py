@@ -80,8 +80,9 @@ def open_mvsec(
     if camera not in ("left", "right"):
         raise SourceError(f"camera must be left or right, got {camera!r}")
     kind = sniff(data)
-    if gt is not None:
-        sniff(gt)
+    if gt is not None and (gt_kind := sniff(gt)) != kind:
+        raise SourceError(f"the gt file is {'a ROS bag' if gt_kind == 'bag' else 'HDF5'} but the data file is "
+                          f"{'a ROS bag' if kind == 'bag' else 'HDF5'}; give both in the same format", path=gt)
     topics = MvsecTopics.for_camera(
         camera, events=events_topic, image=image_topic, gps=gps_topic, pose=pose_topic
     )

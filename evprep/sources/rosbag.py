@@ -7,6 +7,7 @@ object per event. ``tests/evprep/sources/test_mvsec.py`` proves both give the sa
 
 from __future__ import annotations
 
+import itertools
 import struct
 from collections.abc import Iterator
 from pathlib import Path
@@ -50,7 +51,8 @@ def _damage_reason(path: Path, rosbags_reason: str) -> str:
         if index_pos == 0:
             return "ROS bag is not indexed (recording was interrupted)"
         if index_pos >= size:
-            return f"truncated ROS bag: the header puts the index at byte {index_pos:,} but the file ends at byte {size:,}"
+            return (f"truncated ROS bag: the header puts the index at byte {index_pos:,} "
+                    f"but the file ends at byte {size:,}")
         return f"damaged ROS bag: the index at byte {index_pos:,} cannot be read ({rosbags_reason})"
     return f"damaged ROS bag: no readable bag header ({rosbags_reason})"
 
@@ -195,7 +197,7 @@ class EventArrayStream:
                 self.guard.last_t = int(chunk.t[-1])
             return chunk
         bounds = np.cumsum([0, *message_sizes])
-        return EventChunk.concatenate([self.guard.apply(chunk[lo:hi]) for lo, hi in zip(bounds[:-1], bounds[1:])])
+        return EventChunk.concatenate([self.guard.apply(chunk[lo:hi]) for lo, hi in itertools.pairwise(bounds)])
 
     def counts(self) -> dict[str, int]:
         return {

@@ -148,3 +148,70 @@ def make_tiny_dataset(
     out = directory / "shards"
     build_split(paths, out, cfg, overwrite=overwrite, progress=False)
     return out
+
+
+def write_straight_drive(
+    path: Path,
+    *,
+    length_m: float = 400.0,
+    speed_mps: float = 10.0,
+    events_per_s: int = 2_000,
+    pose_hz: float = 10.0,
+    northing_m: float = 0.0,
+    t0_us: int = T0_US,
+    sensor_size: tuple[int, int] = (32, 24),
+    silent: tuple[tuple[float, float], ...] = (),
+    pose_gaps: tuple[tuple[float, float], ...] = (),
+    frames: bool = False,
+    crs: str = CRS,
+    seed: int = 0,
+) -> Path:
+    """A noiseless drive east along a straight road: the test case whose bins and positions are known.
+
+    Events are evenly spaced in time (``events_per_s``) except in the ``silent`` intervals (seconds from
+    the start, half-open); pose fixes are dropped strictly inside the ``pose_gaps`` intervals. Position
+    at time s seconds is ``(ORIGIN_E + speed·s, ORIGIN_N + northing_m)`` (or local metres with
+    ``crs="local"``).
+    """
+    rng = np.random.default_rng(seed)
+    duration_us = int(round(length_m / speed_mps * 1e6))
+    n = int(events_per_s * duration_us / 1e6)
+    # Evenly spaced from 0 to the full duration inclusive, so the last window is complete.
+    t_rel = (np.arange(n + 1, dtype=np.int64) * duration_us) // max(n, 1)
+    keep = np.ones(n + 1, bool)
+    for a, b in silent:
+        keep &= ~((t_rel >= a * 1e6) & (t_rel < b * 1e6))
+    t_rel = t_rel[keep]
+    width, height = sensor_size
+    x = rng.integers(0, width, len(t_rel))
+    y = rng.integers(0, height, len(t_rel))
+    p = rng.integers(0, 2, len(t_rel))
+    pose_t = np.arange(0, duration_us + 1, int(round(1e6 / pose_hz)), dtype=np.int64)
+    keep_pose = np.ones(len(pose_t), bool)
+    for a, b in pose_gaps:
+        keep_pose &= ~((pose_t > a * 1e6) & (pose_t < b * 1e6))
+    pose_t = pose_t[keep_pose]
+    e = speed_mps * pose_t / 1e6
+    nn = np.full(len(pose_t), northing_m)
+    from evprep.events import EventChunk
+    from evprep.geo import LOCAL_CRS, track_from_local
+
+    if crs == LOCAL_CRS:
+        track = track_from_local(t0_us + pose_t, e, nn)
+    else:
+        lat, lon = unproject_to_wgs84(ORIGIN_E + e, ORIGIN_N + nn, crs)
+        track = track_from_wgs84(t0_us + pose_t, lat, lon, crs=crs)
+        # Exact metres (no projection round trip), so hand-computed distances hold to the micrometre.
+        track = type(track)(t=track.t, easting=ORIGIN_E + e, northing=ORIGIN_N + nn, lat=track.lat, lon=track.lon,
+                            alt=track.alt, crs=crs)
+    with RecordingWriter(path, sensor_size=sensor_size, source_format="synth-straight", codec="lzf",
+                         overwrite=True) as writer:
+        writer.add_events(EventChunk.from_arrays(x, y, t0_us + t_rel, p))
+        if frames:
+            ft = np.arange(0, duration_us, 50_000, dtype=np.int64)
+            images = (np.arange(len(ft), dtype=np.int64)[:, None, None] % 256 * np.ones((1, height, width))).astype(
+                np.uint8)
+            writer.add_frames(t0_us + ft, images)
+        writer.set_poses(track)
+        writer.commit()
+    return path

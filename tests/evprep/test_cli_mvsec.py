@@ -174,3 +174,30 @@ def test_evprep_does_not_import_torch():
     code = "import sys, evprep.cli, evprep.convert, evprep.sources.mvsec; print('torch' in sys.modules)"
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert res.stdout.strip() == "False"
+
+
+def test_mixed_bag_and_hdf5_is_refused(bags, tmp_path):
+    from evprep.synth.mvsec_writer import write_mvsec_hdf5
+
+    write_mvsec_hdf5(tmp_path / "h_data.hdf5", tmp_path / "h_gt.hdf5", bags.events, bags.poses)
+    assert convert("seq_data.bag", "h_gt.hdf5") == (
+        1, "Error: h_gt.hdf5: the gt file is HDF5 but the data file is a ROS bag; give both in the same format\n"
+    )
+
+
+def test_hdf5_through_the_cli(bags, tmp_path):
+    from evprep.synth.mvsec_writer import write_mvsec_hdf5
+
+    write_mvsec_hdf5(tmp_path / "h_data.hdf5", tmp_path / "h_gt.hdf5", bags.events, bags.poses, bags.frames)
+    code, out = convert("h_data.hdf5", "h_gt.hdf5")
+    assert code == 0 and out.splitlines()[1] == "  events 20,000 over 2.0 s, frames 5, poses 20 (local, 21 m)"
+
+
+def test_position_topic_overrides(bags, tmp_path):
+    # A missing GPS topic name falls back to the pose topic; a pose topic override that exists nowhere fails.
+    code, out = convert("seq_data.bag", "seq_gt.bag", "--gps-topic", "/ublox/fix")
+    assert code == 0 and "(local," in out
+    code, out = convert("seq_data.bag", "seq_gt.bag", "--gps-topic", "/ublox/fix", "--pose-topic", "/slam/pose",
+                        "--overwrite")
+    assert (code, out) == (1, "Error: seq_gt.bag: neither /ublox/fix nor /slam/pose found; the bag has: "
+                              "/davis/left/pose (geometry_msgs/PoseStamped), /gps/fix (sensor_msgs/NavSatFix)\n")

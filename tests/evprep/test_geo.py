@@ -63,7 +63,7 @@ def local(t, e, n):
 
 def test_interpolation_is_linear_and_refuses_gaps_and_the_outside():
     tr = local([0, 10, 20, 100], [0, 10, 20, 100], [0, 0, 0, 0])
-    e, n, valid = interpolate_positions(tr, np.array([5, 15, 50, -1, 101, 20]), max_gap_us=30)
+    e, _, valid = interpolate_positions(tr, np.array([5, 15, 50, -1, 101, 20]), max_gap_us=30)
     assert valid.tolist() == [True, True, False, False, False, True]
     assert e[0] == 5 and e[1] == 15 and e[5] == 20 and np.isnan(e[2])
 

@@ -185,7 +185,7 @@ def test_hdf5_round_trip(tmp_path):
     case = make_case()
     data, gt = write_mvsec_hdf5(tmp_path / "s_data.hdf5", tmp_path / "s_gt.hdf5", case.events, case.poses,
                                 case.frames)
-    summary, _ = convert_case(tmp_path, data, gt)
+    convert_case(tmp_path, data, gt)
     with Recording(tmp_path / "out.h5") as rec:
         back = EventChunk.concatenate(rec.iter_events())
         assert np.array_equal(back.x, case.events.x) and np.array_equal(back.p, case.events.p)
@@ -199,5 +199,5 @@ def test_hdf5_round_trip(tmp_path):
 def test_hdf5_without_gt_is_refused(tmp_path):
     case = make_case(n_events=10)
     data, _ = write_mvsec_hdf5(tmp_path / "s_data.hdf5", tmp_path / "s_gt.hdf5", case.events, case.poses)
-    with pytest.raises(SourceError, match="carry no GPS; give the matching _gt.hdf5 with --gt"):
+    with pytest.raises(SourceError, match=r"carry no GPS; give the matching _gt\.hdf5 with --gt"):
         open_mvsec(data, None).poses()

@@ -1,0 +1,33 @@
+"""Every command has help text and is documented in the README (sqlite-utils' rule)."""
+
+from pathlib import Path
+
+import click
+import pytest
+
+README = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+
+
+def command_paths(group: click.Group, prefix: str):
+    for name, cmd in sorted(group.commands.items()):
+        path = f"{prefix} {name}"
+        yield path, cmd
+        if isinstance(cmd, click.Group):
+            yield from command_paths(cmd, path)
+
+
+def all_commands():
+    from evprep.cli import main as evprep_main
+
+    out = list(command_paths(evprep_main, "evprep"))
+    try:
+        from evvpr.cli import main as evvpr_main
+    except ImportError:  # the trainer's dependencies are an extra
+        return out
+    return out + list(command_paths(evvpr_main, "evvpr"))
+
+
+@pytest.mark.parametrize(("path", "cmd"), all_commands(), ids=lambda v: v if isinstance(v, str) else "")
+def test_command_has_help_and_is_in_the_readme(path, cmd):
+    assert (cmd.help or "").strip(), f"{path} has no help text"
+    assert f"`{path}" in README, f"{path} is not documented in README.md"
