@@ -58,7 +58,7 @@ class RecordingBins:
 
 
 def time_anchors(t_first: int, t_last: int, stride_us: int, span_us: int = 0) -> np.ndarray:
-    """Start times ``t_first + k·stride`` up to ``t_last`` whose span ``[start, start + span)`` ends by ``t_last + 1``."""
+    """Start times ``t_first + k·stride`` up to ``t_last`` whose ``[start, start + span)`` ends by ``t_last + 1``."""
     usable = min(t_last + 1 - span_us, t_last) - t_first
     if usable < 0:
         return np.empty(0, np.int64)

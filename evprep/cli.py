@@ -103,6 +103,11 @@ from evprep.cli_split import split_cmd; main.add_command(split_cmd)  # noqa: E40
 from evprep.cli_split import stats_cmd; main.add_command(stats_cmd)  # noqa: E402, E702, I001
 from evprep.cli_split import verify_cmd; main.add_command(verify_cmd)  # noqa: E402, E702, I001
 from evprep.cli_split import plot_cmd; main.add_command(plot_cmd)  # noqa: E402, E702, I001
+from evprep.cli_sources import convert_ddd17; convert.add_command(convert_ddd17)  # noqa: E402, E702, I001
+from evprep.cli_sources import convert_brisbane; convert.add_command(convert_brisbane)  # noqa: E402, E702, I001
+from evprep.cli_sources import convert_h5; convert.add_command(convert_h5)  # noqa: E402, E702, I001
+from evprep.cli_emulate import emulate_cmd; main.add_command(emulate_cmd)  # noqa: E402, E702, I001
+from evprep.cli_emulate import convert_robotcar; convert.add_command(convert_robotcar)  # noqa: E402, E702, I001
 # (END command registrations)
 
 

@@ -332,7 +332,7 @@ class ShardSet:
         self._recordings = self.bins["recording"].to_numpy()
         self._easting = self.bins["easting"].to_numpy()
         self._northing = self.bins["northing"].to_numpy()
-        self._files: dict[int, h5py.File] = {}
+        self._files: dict[int, _OpenShard] = {}
         self._pid = os.getpid()
 
     # -- metadata ---------------------------------------------------------------------------------
@@ -398,21 +398,17 @@ class ShardSet:
         return table
 
     # -- reading bins -----------------------------------------------------------------------------
-    def _file(self, shard: int) -> h5py.File:
+    def _handle(self, shard: int) -> _OpenShard:
         pid = os.getpid()
         if pid != self._pid:
             # A forked worker must not share the parent's HDF5 handles: forget them and open its own.
             self._files = {}
             self._pid = pid
-        h5 = self._files.get(shard)
-        if h5 is None:
-            path = self.directory / self._shard_paths[shard]
-            try:
-                h5 = h5py.File(path, "r")
-            except OSError as err:
-                raise ShardError(f"cannot open shard ({err})", path=path) from None
-            self._files[shard] = h5
-        return h5
+        handle = self._files.get(shard)
+        if handle is None:
+            handle = _OpenShard(self.directory / self._shard_paths[shard])
+            self._files[shard] = handle
+        return handle
 
     def read_bin(self, i: int) -> BinData:
         """Events, position and frame of the bin at positional row ``i`` of :attr:`bins`."""
@@ -420,20 +416,20 @@ class ShardSet:
             raise IndexError(f"bin {i} out of range (0..{len(self.bins) - 1})")
         shard = int(self._shard_index[i])
         row = int(self._rows[i])
-        h5 = self._file(shard)
+        handle = self._handle(shard)
         offsets = self._offsets[shard]
         lo, hi = int(offsets[row]), int(offsets[row + 1])
-        ev = h5["events"]
-        frame = h5["frames/image"][row] if "frames" in h5 else None
+        x, y, t, p = (handle.read_events(k, lo, hi) for k in range(4))
         return BinData(
             id=int(self._ids[i]), recording=str(self._recordings[i]),
-            x=ev["x"][lo:hi], y=ev["y"][lo:hi], t=ev["t"][lo:hi].astype(np.int64), p=ev["p"][lo:hi],
-            easting=float(self._easting[i]), northing=float(self._northing[i]), frame=frame,
+            x=x, y=y, t=t.astype(np.int64), p=p,
+            easting=float(self._easting[i]), northing=float(self._northing[i]), frame=handle.read_frame(row),
         )
 
     def close(self) -> None:
-        for h5 in self._files.values():
-            h5.close()
+        if self._pid == os.getpid():
+            for handle in self._files.values():
+                handle.close()
         self._files = {}
 
     def __getstate__(self) -> dict[str, Any]:
@@ -448,6 +444,51 @@ class ShardSet:
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
         self.close()
+
+
+class _OpenShard:
+    """One process's open shard: HDF5 handles, plus raw reads for contiguous uncompressed event datasets.
+
+    Such a dataset is one run of bytes at a fixed file offset, so a bin's events are read with a single
+    ``preadv`` straight into a numpy array: no HDF5 selection machinery per read, which is most of the
+    cost of a 20,000-event bin otherwise (pipelines/bench/bench_split.py measures both).
+    """
+
+    def __init__(self, path: Path) -> None:
+        try:
+            self.h5 = h5py.File(path, "r")
+        except OSError as err:
+            raise ShardError(f"cannot open shard ({err})", path=path) from None
+        self.datasets = [self.h5["events"][name] for name in ("x", "y", "t", "p")]
+        self.frames = self.h5["frames/image"] if "frames" in self.h5 else None
+        self.raw: list[tuple[int, np.dtype] | None] = []
+        for ds in self.datasets:
+            offset = ds.id.get_offset()
+            plain = ds.chunks is None and ds.compression is None and offset is not None
+            self.raw.append((int(offset), ds.dtype) if plain and hasattr(os, "preadv") else None)
+        self.fd = os.open(path, os.O_RDONLY) if any(self.raw) else None
+
+    def read_events(self, k: int, lo: int, hi: int) -> np.ndarray:
+        raw = self.raw[k]
+        if raw is None or self.fd is None:
+            return self.datasets[k][lo:hi]
+        offset, dtype = raw
+        out = np.empty(hi - lo, dtype)
+        if hi > lo:
+            got = os.preadv(self.fd, [out], offset + lo * dtype.itemsize)
+            if got != out.nbytes:
+                raise ShardError(f"short read: {got} of {out.nbytes} bytes at offset {offset + lo * dtype.itemsize}",
+                                 path=self.h5.filename)
+        return out
+
+    def read_frame(self, row: int) -> np.ndarray | None:
+        return None if self.frames is None else self.frames[row]
+
+    def close(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+        self.h5.close()
 
 
 def split_bins(bins: pd.DataFrame, split: str, role: int | None = None) -> pd.DataFrame:

@@ -18,9 +18,12 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, NamedTuple
 
-import tomllib
-
 from evprep.errors import ConfigError
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10: the same parser, packaged as tomli
+    import tomli as tomllib  # type: ignore[no-redef]
 
 
 class Window(NamedTuple):
@@ -109,20 +112,22 @@ FIELD_NAMES = tuple(f.name for f in fields(SplitConfig))
 _TIME_UNITS = {"us": 1, "ms": 1_000, "s": 1_000_000}
 
 
-def parse_duration_us(text: str, *, what: str) -> int:
+def parse_duration_us(text: str, *, what: str, shown: str | None = None) -> int:
+    """``50ms`` → 50000; errors quote ``shown`` (the whole option value) when given."""
+    shown = text if shown is None else shown
     match = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*(us|ms|s)\s*", text)
     if not match:
-        raise ConfigError(f"{what} {text!r}: expected a duration such as 50ms, 0.5s or 20000us")
+        raise ConfigError(f"{what} {shown!r}: expected a duration such as 50ms, 0.5s or 20000us")
     value = float(match.group(1)) * _TIME_UNITS[match.group(2)]
     if value < 1:
-        raise ConfigError(f"{what} {text!r}: must be at least 1 µs")
+        raise ConfigError(f"{what} {shown!r}: must be at least 1 µs")
     return int(round(value))
 
 
 def parse_window(text: str) -> Window:
     kind, _, rest = text.partition(":")
     if kind == "time":
-        return Window("time", parse_duration_us(rest, what="window"))
+        return Window("time", parse_duration_us(rest, what="window", shown=text))
     if kind == "count":
         if not rest.strip().isdigit() or int(rest) < 1:
             raise ConfigError(f"window {text!r}: expected count:N with N a positive integer")
@@ -133,7 +138,7 @@ def parse_window(text: str) -> Window:
 def parse_stride(text: str) -> Stride:
     kind, _, rest = text.partition(":")
     if kind == "time":
-        return Stride("time", float(parse_duration_us(rest, what="stride")))
+        return Stride("time", float(parse_duration_us(rest, what="stride", shown=text)))
     if kind == "count":
         if not rest.strip().isdigit() or int(rest) < 1:
             raise ConfigError(f"stride {text!r}: expected count:N with N a positive integer")

@@ -23,7 +23,7 @@ class ModelConfig:
     representation: str = "est"
     channels: int = 9  # C time channels of the voxel grids [ref]
     est_kernel: str = "table"  # "table" (fast, interpolated MLP table) or "direct" (MLP per event and channel)
-    est_table_size: int = 64  # table entries per channel spacing 1/(C-1) of the fast EST (see est.py)
+    est_table_size: int = 256  # table entries per channel spacing 1/(C-1) of the fast EST (see est.py)
     # Input geometry: "reference" = the EST reference (centre square crop, nearest resize to 224×224);
     # otherwise crop ("none", "center-square" or "HxW", centred) then resize ("none" or "HxW").
     input: str = "reference"
@@ -131,14 +131,16 @@ def _check(config: Config) -> Config:
     if m.crop not in ("none", "center-square"):
         parse_size(m.crop, "model.crop")
     parse_size(m.resize, "model.resize")
-    positive = {"model.channels": m.channels - 1, "model.clusters": m.clusters, "model.est_table_size": m.est_table_size,
+    if m.channels < 2:
+        raise ConfigError(f"needs at least 2 time channels, got {m.channels}", where="model.channels")
+    positive = {"model.clusters": m.clusters, "model.est_table_size": m.est_table_size,
                 "train.epochs": t.epochs, "train.batch_size": t.batch_size, "train.lr": t.lr,
                 "mining.cache_refresh": mi.cache_refresh, "eval.batch_size": e.batch_size,
                 "train.cache_batch_size": t.cache_batch_size, "train.log_every": t.log_every,
                 "train.kmeans_per_bin": t.kmeans_per_bin, "train.kmeans_samples": t.kmeans_samples}
     for key, value in positive.items():
         if not value > 0:
-            raise ConfigError(f"must be positive (channels at least 2), got {value}", where=key)
+            raise ConfigError(f"must be positive, got {value}", where=key)
     if not 0.0 <= t.val_fraction < 1.0:
         raise ConfigError(f"must be in [0, 1), got {t.val_fraction}", where="train.val_fraction")
     if not e.recall_n or any(n < 1 for n in e.recall_n):

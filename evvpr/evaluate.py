@@ -168,7 +168,7 @@ def load_model(run_or_ckpt: Path, sensor_size: tuple[int, int], device: torch.de
 
 
 def split_rows(bins: pd.DataFrame, split: str, role: int | None = None) -> np.ndarray:
-    mask = np.ones(len(bins), dtype=bool) if split == "all" else (bins["split"] == split).to_numpy()
+    mask = np.ones(len(bins), dtype=bool) if split == "all" else (bins["split"] == split).to_numpy().copy()
     if role is not None:
         mask &= (bins["role"] == role).to_numpy()
     return np.flatnonzero(mask)

@@ -337,7 +337,7 @@ def fit(shard_dir: Path, run_dir: Path, config: Config, *, resume: bool = False,
         if checkpoint.get("world_size") != world.size and state.tuples:
             # the stored tuples were split for another number of processes: mine this chunk again
             state.tuples, state.chunk_step, state.chunk_steps = [], 0, 0
-        log(f"resumed {run_dir} at step {state.step}, epoch {state.epoch + 1}")
+        log(f"resumed {run_dir} at step {state.step} ({state.epoch} epochs done)")
     elif world.main:
         alpha = init_netvlad(model, data, config, device, progress)
         log(f"NetVLAD initialised by k-means: K = {config.model.clusters}, alpha = {alpha:.2f}")
@@ -446,7 +446,8 @@ def fit(shard_dir: Path, run_dir: Path, config: Config, *, resume: bool = False,
         recalls = _validate(model, data, config, world, device, progress)
         state.epoch += 1
         state.chunk = 0
-        line = f"epoch {state.epoch}/{t.epochs}: step {state.step}, loss {epoch_loss:.4f}, lr {scheduler.get_last_lr()[0]:.2e}"
+        lr = scheduler.get_last_lr()[0]
+        line = f"epoch {state.epoch}/{t.epochs}: step {state.step}, loss {epoch_loss:.4f}, lr {lr:.2e}"
         if recalls is not None:
             improved = recalls[5] > state.best_r5
             if improved:
@@ -455,7 +456,7 @@ def fit(shard_dir: Path, run_dir: Path, config: Config, *, resume: bool = False,
                 state.bad_epochs += 1
             line += ", val " + " ".join(f"R@{n} {v:.2f}" for n, v in recalls.items())
             if metrics is not None:
-                metrics.write({"kind": "val", "step": state.step, "epoch": state.epoch, "lr": scheduler.get_last_lr()[0],
+                metrics.write({"kind": "val", "step": state.step, "epoch": state.epoch, "lr": lr,
                                **{f"R@{n}": v for n, v in recalls.items()},
                                "elapsed_s": time.perf_counter() - started})
             if t.patience and state.bad_epochs >= t.patience:

@@ -61,9 +61,14 @@ class Emulation:
                 yield chunk
 
     def counts(self) -> dict[str, int]:
+        """Repairs and limits hit (for a recording's ``counts``): pairs whose upsampling was capped."""
+        return {"interpolation_pairs_capped": self.interpolator.stats.pairs_upsampling_capped}
+
+    def statistics(self) -> dict[str, int]:
+        """Everything counted: frames in and out, events by kind, sub-steps, warnings v2e would log."""
         out = dict(self.interpolator.stats.counts())
         if self.emulator is not None:
-            out.update({f"emulator_{k}": v for k, v in self.emulator.stats.to_dict().items()})
+            out.update(self.emulator.stats.to_dict())
         return out
 
 

@@ -128,6 +128,7 @@ class DvsEmulator:
         self._rho_off: np.ndarray | np.float32 = np.float32(1.0)
         self._leak_scale: np.ndarray = np.empty(0, np.float32)
         self._noise_amplitude = 0.0
+        self._jitter_pool: np.ndarray = np.empty(0, np.float32)
 
     # -- state ----------------------------------------------------------------------------------
     @property
@@ -185,6 +186,12 @@ class DvsEmulator:
         z = rng.standard_normal(self._n)
         self._leak_scale = (10.0 ** (p.noise_rate_cov_decades * z)).astype(np.float32)
         self._last_event_us = np.full(self._n, -p.refractory_period_s * 1e6, dtype=np.float64)
+        if p.leak_rate_hz > 0 and p.leak_jitter_fraction > 0:
+            # Fresh N(0,1) per pixel per frame is the costliest draw of the model (≈ 60 % of a frame) for a
+            # 10 % jitter on a drift of ~1e-5 ln per frame; a window at a random offset into a frozen pool
+            # gives exactly N(0,1) marginals at a fraction of the cost (see docs/emulator.md).
+            pool = max(4 * self._n, min(16 * self._n, 1 << 22))
+            self._jitter_pool = rng.standard_normal(pool, dtype=np.float32)
         if p.photoreceptor_noise:
             self._noise = np.zeros(self._n, np.float32)
             self._noise_amplitude = _photoreceptor_noise_amplitude(p, rng)
@@ -230,7 +237,7 @@ class DvsEmulator:
         if p.leak_rate_hz > 0:
             rate = self._leak_scale * np.float32(p.leak_rate_hz)
             if p.leak_jitter_fraction > 0:
-                jitter = rng.standard_normal(self._n, dtype=np.float32)
+                jitter = self._jitter_normals()
                 rate = rate * (np.float32(1.0) - np.float32(p.leak_jitter_fraction) * jitter)
             self._memorised = self._memorised - np.float32(dt_s) * rate * self._theta_on
         # 5.–6. Threshold crossings per pixel (ON and OFF exclude each other: D has one sign).
@@ -270,6 +277,10 @@ class DvsEmulator:
         self._t_prev = t_us
         return chunk
 
+    def _jitter_normals(self) -> np.ndarray:
+        offset = int(self._rng.integers(0, len(self._jitter_pool) - self._n + 1))
+        return self._jitter_pool[offset: offset + self._n]
+
     # -- v2e timing: the global sub-step grid -----------------------------------------------------
     def _grid_events(
         self, pix: np.ndarray, counts: np.ndarray, polarity: np.ndarray, t_prev: int, dt_us: int
@@ -283,8 +294,8 @@ class DvsEmulator:
         t_prev_rel = float(t_prev - self._origin)
         if refractory_us > step_us:
             # Kept sub-steps: the first m with t_prev + m·s − T > R (strict), then every q-th.
-            stride = math.floor(refractory_us / step_us) + 1
-            first = np.floor((self._last_event_us[pix] + refractory_us - t_prev_rel) / step_us).astype(np.int64) + 1
+            stride = int(first_exceeding(np.array([float(refractory_us)]), step_us)[0])
+            first = first_exceeding(self._last_event_us[pix] + refractory_us - t_prev_rel, step_us)
             np.maximum(first, 1, out=first)
             kept = np.where(first <= counts, (counts - first) // stride + 1, 0)
             fired = kept > 0
@@ -294,6 +305,10 @@ class DvsEmulator:
             stride = 1
             first = np.ones(len(pix), np.int64)
             kept = counts
+            if refractory_us > 0:
+                # The test is only needed when R > s, but the memory always follows the last event, so that
+                # the next frame's first sub-step is tested against it.
+                self._last_event_us[pix] = t_prev_rel + counts * step_us
         total = int(kept.sum())
         if total == 0:
             return EventChunk.empty(), kept
@@ -302,8 +317,11 @@ class DvsEmulator:
         within = np.arange(total, dtype=np.int64) - starts[owner]
         substep = first[owner] + within * stride
         # v2e emits sub-step by sub-step, each block in a random order: sort by (sub-step, random rank).
-        rank = self._order_rng.permutation(total)
-        order = rank if substeps == 1 else np.argsort(substep * total + rank)
+        # A random permutation, then a stable (radix) sort by sub-step: uniform order inside each block.
+        order = self._order_rng.permutation(total)
+        if substeps > 1:
+            key = substep[order].astype(np.uint16 if substeps < 1 << 16 else np.int64)
+            order = order[np.argsort(key, kind="stable")]
         owner, substep = owner[order], substep[order]
         flat = pix[owner]
         t = t_prev + (substep * dt_us) // substeps
@@ -416,6 +434,18 @@ class DvsEmulator:
         self._memorised[noisy] = self._photoreceptor[noisy]
         pol = np.concatenate([np.ones(len(on_pix), np.uint8), np.zeros(len(off_pix), np.uint8)])
         return EventChunk.from_arrays(noisy % self.width, noisy // self.width, np.full(len(noisy), t_us), pol)
+
+
+def first_exceeding(limit: np.ndarray, step: float) -> np.ndarray:
+    """Smallest integer m with ``m * step > limit`` (float predicate, exactly; not just ⌊limit/step⌋ + 1).
+
+    Division and multiplication round differently; correcting the quotient by one either way makes the
+    closed form agree bit for bit with a loop that tests ``m * step > limit`` sub-step by sub-step.
+    """
+    m = np.floor(limit / step).astype(np.int64) + 1
+    m -= ((m - 1) * step > limit).astype(np.int64)
+    m += (m * step <= limit).astype(np.int64)
+    return m
 
 
 def _photoreceptor_noise_amplitude(params: DvsParams, rng: np.random.Generator) -> float:

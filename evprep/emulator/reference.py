@@ -35,16 +35,19 @@ class LoopDvsEmulator(DvsEmulator):
         t_prev_rel = float(t_prev - self._origin)
         kept_on = np.zeros(self._n, np.int64)
         kept_off = np.zeros(self._n, np.int64)
+        # The refractory test t_prev + m·s − T > R, written as m·s > T + R − t_prev so that it is the same
+        # float predicate as the closed form's; within the frame, (m − m_last)·s > R.
+        limit = self._last_event_us + refractory_us - t_prev_rel
+        last_m = np.zeros(self._n, np.int64)
         blocks: list[EventChunk] = []
         for m in range(1, substeps + 1):
-            tau = t_prev_rel + m * step_us
             on = n_on >= m
             off = n_off >= m
             if use_refractory:
-                ready = (tau - self._last_event_us) > refractory_us
+                ready = np.where(last_m > 0, (m - last_m) * step_us > refractory_us, m * step_us > limit)
                 on &= ready
                 off &= ready
-                self._last_event_us[on | off] = tau
+            last_m[on | off] = m
             kept_on += on
             kept_off += off
             on_pix = np.flatnonzero(on)
@@ -56,5 +59,8 @@ class LoopDvsEmulator(DvsEmulator):
             perm = self._order_rng.permutation(len(flat))
             t = np.full(len(flat), t_prev + (m * dt_us) // substeps, np.int64)
             blocks.append(EventChunk.from_arrays(flat[perm] % self.width, flat[perm] // self.width, t, pol[perm]))
+        if refractory_us > 0:
+            fired = last_m > 0
+            self._last_event_us[fired] = t_prev_rel + last_m[fired] * step_us
         kept = np.where(is_on, kept_on[pix], kept_off[pix])
         return EventChunk.concatenate(blocks), kept

@@ -56,6 +56,7 @@ class V2eH5Writer:
         self._n = 0
         self._with_frames = frames
         self._n_frames = 0
+        self._pending_frames: list[tuple[int, np.ndarray]] = []
         self._closed = False
 
     @property
@@ -76,14 +77,32 @@ class V2eH5Writer:
         rows[:, 3] = chunk.p
         self._pending.append(rows)
         self._pending_rows += len(rows)
+        self._resolve_frames(chunk)
         if self._pending_rows >= V2E_CHUNK_ROWS:
             self._flush()
 
     def add_frame(self, t_us: int, image: np.ndarray) -> None:
-        """One input frame (``--ddd_output``): stored with the event count written so far."""
-        if not self._with_frames:
-            return
-        image = np.asarray(image, np.uint8)
+        """One input frame (``--ddd_output``), added before the events after it.
+
+        Its ``frame_idx`` (the number of events up to and including its time) is known once an event after
+        it arrives, so frames wait in a small queue until then (or until :meth:`commit`).
+        """
+        if self._with_frames:
+            self._pending_frames.append((int(t_us), np.asarray(image, np.uint8)))
+
+    def _resolve_frames(self, chunk: EventChunk | None) -> None:
+        while self._pending_frames:
+            t_us, image = self._pending_frames[0]
+            if chunk is None:
+                index = self.n_events
+            elif len(chunk) and int(chunk.t[-1]) > t_us:
+                index = self.n_events - len(chunk) + int(np.searchsorted(chunk.t, t_us, side="right"))
+            else:
+                return
+            self._pending_frames.pop(0)
+            self._write_frame(t_us, image, index)
+
+    def _write_frame(self, t_us: int, image: np.ndarray, index: int) -> None:
         if "frame" not in self._h5:
             h, w = image.shape
             self._h5.create_dataset("frame", shape=(0, h, w), maxshape=(None, h, w), dtype="u1",
@@ -92,7 +111,7 @@ class V2eH5Writer:
             self._h5.create_dataset("frame_idx", shape=(0,), maxshape=(None,), dtype="<u8", chunks=(4096,))
         k = self._n_frames
         for name, value in (("frame", image), ("frame_ts", v2e_time_us(np.array([t_us - self.t_origin_us]))[0]),
-                            ("frame_idx", np.uint64(self.n_events))):
+                            ("frame_idx", np.uint64(index))):
             ds = self._h5[name]
             ds.resize((k + 1, *ds.shape[1:]))
             ds[k] = value
@@ -108,6 +127,7 @@ class V2eH5Writer:
         self._pending, self._pending_rows = [], 0
 
     def commit(self) -> Path:
+        self._resolve_frames(None)
         self._flush()
         self._h5.close()
         self._closed = True

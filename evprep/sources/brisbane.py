@@ -95,7 +95,8 @@ class NmeaFixes:
 
 
 def _utc_us(date: dt.date, tod: dt.time) -> int:
-    stamp = dt.datetime.combine(date, tod.replace(tzinfo=None), tzinfo=dt.timezone.utc)
+    utc = dt.timezone.utc  # noqa: UP017 - Python 3.10 has no dt.UTC
+    stamp = dt.datetime.combine(date, tod.replace(tzinfo=None), tzinfo=utc)
     return int(stamp.timestamp()) * 1_000_000 + stamp.microsecond
 
 
@@ -144,18 +145,39 @@ def read_nmea(path: Path) -> NmeaFixes:
                 counts["nmea_unparsable"] += 1
                 continue
             if not isinstance(tod, dt.time):
-                counts["nmea_no_fix"] += 1
+                counts["nmea_unparsable"] += 1
                 continue
             records.append((lineno, date, tod, lat, lon, alt, has_fix))
-    dates = [r[1] for r in records]
-    ref = next((i for i, d in enumerate(dates) if d is not None), None)
+    has_fix = np.array([r[6] for r in records], bool)
+    lat = np.array([r[3] for r in records], np.float64)
+    lon = np.array([r[4] for r in records], np.float64)
+    alt = np.array([r[5] for r in records], np.float64)
+    counts["nmea_no_fix"] += int((~has_fix).sum())
+    zero = has_fix & (lat == 0) & (lon == 0)
+    counts["nmea_zero_fix"] += int(zero.sum())
+    ok = has_fix & ~zero
+    if ok.sum() < 2:
+        damaged = ", ".join(f"{k.removeprefix('nmea_').replace('_', ' ')} {v}" for k, v in counts.items()
+                            if v and k != "nmea_sentences_ignored")
+        raise SourceError(
+            f"only {int(ok.sum())} valid RMC/GGA fixes in {len(records)} timestamped sentences"
+            + (f" (skipped: {damaged})" if damaged else ""),
+            path=path,
+        )
+    t_all = _sentence_times(records, path)
+    return NmeaFixes(t_all[ok], lat[ok], lon[ok], alt[ok], first_time_us=int(t_all[0]), counts=counts)
+
+
+def _sentence_times(records: list[tuple[int, dt.date | None, dt.time, float, float, float, bool]],
+                    path: Path) -> np.ndarray:
+    """UTC µs of each sentence; GGA sentences (time of day only) take the date of the nearest RMC before
+    them (after them at the start of the file), corrected across midnight."""
+    ref = next((i for i, r in enumerate(records) if r[1] is not None), None)
     if ref is None:
         raise SourceError("no RMC sentence with a date: the fixes cannot be placed in time", path=path)
-    # GGA sentences take the date of the nearest RMC before them (after them at the start of the file),
-    # corrected across midnight.
     t_all = np.empty(len(records), np.int64)
     cur_date, cur_tod = records[ref][1], records[ref][2]
-    for i, (_ln, date, tod, *_rest) in enumerate(records):
+    for i, (_line, date, tod, *_rest) in enumerate(records):
         if date is not None:
             cur_date, cur_tod = date, tod
             t_all[i] = _utc_us(date, tod)
@@ -167,22 +189,7 @@ def read_nmea(path: Path) -> NmeaFixes:
         elif delta > 43_200_000_000:
             t -= 86_400_000_000
         t_all[i] = t
-    has_fix = np.array([r[6] for r in records], bool)
-    lat = np.array([r[3] for r in records], np.float64)
-    lon = np.array([r[4] for r in records], np.float64)
-    alt = np.array([r[5] for r in records], np.float64)
-    counts["nmea_no_fix"] += int((~has_fix).sum())
-    zero = has_fix & (lat == 0) & (lon == 0)
-    counts["nmea_zero_fix"] += int(zero.sum())
-    ok = has_fix & ~zero
-    if ok.sum() < 2:
-        damaged = ", ".join(f"{k.removeprefix('nmea_').replace('_', ' ')} {v}" for k, v in counts.items() if v)
-        raise SourceError(
-            f"only {int(ok.sum())} valid RMC/GGA fixes in {len(records)} timestamped sentences"
-            + (f" (skipped: {damaged})" if damaged else ""),
-            path=path,
-        )
-    return NmeaFixes(t_all[ok], lat[ok], lon[ok], alt[ok], first_time_us=int(t_all[0]), counts=counts)
+    return t_all
 
 
 # -- the source -----------------------------------------------------------------------------------------

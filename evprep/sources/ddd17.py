@@ -33,7 +33,7 @@ import numpy as np
 from tqdm import tqdm
 
 from evprep.errors import FormatError, SourceError
-from evprep.events import EventChunk, rechunk
+from evprep.events import EventChunk
 from evprep.geo import PoseTrack, sort_unique_times, track_from_wgs84
 from evprep.sources.base import Frame
 
@@ -62,8 +62,8 @@ FRAME_HEADER_DTYPE = np.dtype([
 FRAME_HEADER_BYTES = 36
 assert FRAME_HEADER_DTYPE.itemsize == FRAME_HEADER_BYTES
 
-ROW_BATCH = 256  # rows per read: ≤ 256 × 64 KiB polarity packets (or 180 KB frames) in memory at once
-CLOCK_SAMPLES = 4096  # polarity packets sampled for the clock offset, spread over the whole file
+ROW_BATCH = 128  # rows per read = one HDF5 chunk of dvs/data (≤ 128 × 64 KiB packets in memory at once)
+CLOCK_SAMPLES = 512  # polarity packets sampled for the clock offset (median error ≈ 1.25·σ/√512)
 GPS_PAIR_US = 500_000  # latitude and longitude of one fix arrive as two messages a few ms apart
 
 
@@ -105,31 +105,54 @@ def parse_host_time(row0: np.ndarray) -> int | None:
     return int(raw)
 
 
-def polarity_arrays(
-    bodies: list[np.ndarray], number: np.ndarray, capacity: np.ndarray, base_us: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Decode the polarity packets of one batch at once: (data uint32, t int64 host µs, packet index).
+def decode_polarity(
+    bodies: list[np.ndarray], number: np.ndarray, capacity: np.ndarray, base_us: np.ndarray,
+    sensor_size: tuple[int, int] = SENSOR_SIZE,
+) -> tuple[EventChunk, int, int]:
+    """Decode the polarity packets of one batch at once → (events, invalid-marked, outside the sensor).
 
-    ``bodies`` are the packets' bodies (``capacity × 8`` bytes each), ``base_us`` per packet the value
-    added to the 31-bit device timestamp: ``(overflow << 31) + host_offset``. Only the first ``number``
-    events of each packet are real (libcaer may allocate more capacity than it fills).
+    ``bodies`` are the packets' bodies (``capacity × 8`` bytes each: uint32 data, int32 timestamp),
+    ``base_us`` per packet the value added to the 31-bit device timestamp, ``(overflow << 31) + host
+    offset``. Only the first ``number`` events of each packet are real (libcaer may allocate more).
+    The 32-bit data word is read as two 16-bit halves so that x and y come out as uint16 without a
+    32-bit intermediate: x = bits 17–31 = high half >> 1; y = bits 2–16 = (low half >> 2) plus bit 0
+    of the high half as y's bit 14 — which only a y ≥ 16384 (outside every sensor) sets.
     """
     buf = bodies[0] if len(bodies) == 1 else np.concatenate(bodies)
-    words = buf.view("<u4").reshape(-1, 2)
+    half = buf.view("<u2").reshape(-1, 4)  # data low, data high, ts low, ts high
+    stamp = buf.view("<i4").reshape(-1, 2)[:, 1]
+    flags = buf.reshape(-1, 8)[:, 0]  # bit 0 valid, bit 1 polarity
+    counts = number.astype(np.int64)
     if not np.array_equal(number, capacity):
         cap = capacity.astype(np.int64)
         starts = np.cumsum(cap) - cap
-        idx = np.arange(len(words), dtype=np.int64) - np.repeat(starts, cap)
-        words = words[idx < np.repeat(number.astype(np.int64), cap)]
-    data = words[:, 0]
-    ts = words[:, 1].view("<i4")
-    counts = number.astype(np.int64)
+        idx = np.arange(len(flags), dtype=np.int64) - np.repeat(starts, cap)
+        real = idx < np.repeat(counts, cap)
+        half, stamp, flags = half[real], stamp[real], flags[real]
+    x = half[:, 1] >> 1
+    y = half[:, 0] >> 2
+    p = np.bitwise_and(flags, 2)
+    p >>= 1
     if len(base_us) and np.all(base_us == base_us[0]):
-        t = ts.astype(np.int64)
-        t += int(base_us[0])
+        t = np.add(stamp, np.int64(base_us[0]), dtype=np.int64)  # one pass: widen and shift together
     else:
-        t = ts.astype(np.int64) + np.repeat(base_us, counts)
-    return data, t, counts
+        t = np.add(stamp, np.repeat(base_us, counts), dtype=np.int64)
+    width, height = sensor_size
+    keep = None
+    n_invalid = n_outside = 0
+    # Whole-array reductions (no temporaries) decide the common case: every event valid and inside.
+    all_valid = len(flags) == 0 or bool(np.bitwise_and.reduce(flags) & 1)
+    if not all_valid:
+        keep = (flags & 1).astype(bool)
+        n_invalid = int(len(keep) - np.count_nonzero(keep))
+    y14 = len(flags) > 0 and bool(np.bitwise_or.reduce(half[:, 1]) & 1)
+    if y14 or int(x.max(initial=0)) >= width or int(y.max(initial=0)) >= height:
+        inside = (x < width) & (y < height) & ((half[:, 1] & 1) == 0)
+        n_outside = int(np.count_nonzero(~inside if keep is None else ~inside & keep))
+        keep = inside if keep is None else keep & inside
+    if keep is not None:
+        x, y, t, p = x[keep], y[keep], t[keep], p[keep]
+    return EventChunk(x, y, t, p), n_invalid, n_outside
 
 
 class Ddd17Source:
@@ -194,7 +217,9 @@ class Ddd17Source:
     def _scan(self) -> list[ClockEpoch]:
         data, ts_ds = self._h5["dvs/data"], self._h5["dvs/timestamp"]
         n_rows = data.shape[0]
-        stride = max(1, n_rows // max(1, self.clock_samples))
+        # The zero tail can be most of a short file: spread the clock samples over the live rows only.
+        n_live = sum(int((ts_ds[lo : lo + (1 << 20)] > 0).sum()) for lo in range(0, n_rows, 1 << 20))
+        stride = max(1, n_live // max(1, self.clock_samples))
         reset_rows: list[int] = []
         samples: list[list[int]] = [[]]  # per epoch: host − device of sampled packets
         frame_rows: list[np.ndarray] = []
@@ -234,11 +259,13 @@ class Ddd17Source:
             pol = np.flatnonzero((types == POLARITY) & (headers["number"] > 0))
             pick = [int(i) for k, i in enumerate(pol) if (phase + k) % stride == 0]
             phase += len(pol)
-            for i in pick:
-                offset = self._packet_offset(data, int(rows[i]), headers[i], int(host[rows[i] - lo]))
-                if offset is not None:
-                    epoch = int(np.searchsorted(reset_rows, rows[i], side="right"))
-                    samples[epoch].append(offset)
+            if pick:
+                # One selection read per batch: far cheaper than one h5py call per sampled row.
+                sel = rows[pick]
+                for i, row0, body in zip(pick, data[sel, 0], data[sel, 2], strict=True):
+                    offset = self._packet_offset(row0, body, headers[i], int(host[rows[i] - lo]))
+                    if offset is not None:
+                        samples[int(np.searchsorted(reset_rows, rows[i], side="right"))].append(offset)
             bar.update(hi - lo)
         bar.close()
         self._frame_rows = np.concatenate(frame_rows) if frame_rows else np.empty(0, np.int64)
@@ -287,11 +314,10 @@ class Ddd17Source:
         return (int(hdr["size"]) == size and int(hdr["ts_offset"]) == ts_off
                 and 0 <= int(hdr["number"]) <= int(hdr["capacity"]))
 
-    def _packet_offset(self, data: h5py.Dataset, row: int, hdr: np.void, host_ts: int) -> int | None:
+    def _packet_offset(self, row0: np.ndarray, body: np.ndarray, hdr: np.void, host_ts: int) -> int | None:
         """host − device time of one polarity packet (its last valid event), or None if unusable."""
         if not self._layout_ok(hdr, POLARITY):
             return None
-        row0, body = data[row, 0], data[row, 2]
         n = int(hdr["number"])
         if len(body) != int(hdr["capacity"]) * 8:
             return None
@@ -316,13 +342,13 @@ class Ddd17Source:
 
     # -- pass 2: events ---------------------------------------------------------------------------------
     def events(self, chunk: int = 1_000_000) -> Iterator[EventChunk]:
-        return rechunk(self._event_batches(), chunk)
+        """Time-ordered chunks of at most ``chunk`` events (one row batch may give several, or a short one)."""
+        return self._event_batches(chunk)
 
-    def _event_batches(self) -> Iterator[EventChunk]:
+    def _event_batches(self, chunk: int) -> Iterator[EventChunk]:
         self.epochs  # noqa: B018 - the scan must run first: it finds the epochs and the clock offsets
         data, ts_ds = self._h5["dvs/data"], self._h5["dvs/timestamp"]
         n_rows = data.shape[0]
-        width, height = SENSOR_SIZE
         bar = tqdm(total=n_rows, desc=f"decode {self.path.name}", unit="row", disable=not self.progress,
                    leave=False)
         for lo in range(0, n_rows, self.row_batch):
@@ -331,8 +357,8 @@ class Ddd17Source:
             if len(live) == 0:
                 bar.update(hi - lo)
                 continue
-            block = data[lo:hi]
-            header_col = block[:, 1]
+            # Only the header and body columns: reading row[0] too costs a third more per row.
+            header_col = data[lo:hi, 1]
             lens = np.fromiter((len(h) for h in header_col[live]), dtype=np.int64, count=len(live))
             live = live[lens == HEADER_BYTES]
             if len(live) == 0:
@@ -343,7 +369,7 @@ class Ddd17Source:
             live, headers = live[is_pol], headers[is_pol]
             ok = ((headers["size"] == 8) & (headers["ts_offset"] == 4) & (headers["number"] >= 0)
                   & (headers["number"] <= headers["capacity"]))
-            bodies = block[live, 2]
+            bodies = data[lo:hi, 2][live]
             body_len = np.fromiter((len(b) for b in bodies), dtype=np.int64, count=len(live))
             expected = headers["capacity"].astype(np.int64) * 8
             truncated = ok & (body_len < expected)
@@ -357,23 +383,15 @@ class Ddd17Source:
             headers = headers[keep]
             base = (headers["ts_overflow"].astype(np.int64) << TS_OVERFLOW_SHIFT) + self._epoch_offsets(
                 live[keep] + lo)
-            word, t, _ = polarity_arrays(list(bodies[keep]), headers["number"], headers["capacity"], base)
-            x = (word >> 17).astype(np.uint16)
-            y = ((word >> 2) & 0x7FFF).astype(np.uint16)
-            p = ((word >> 1) & 1).astype(np.uint8)
-            good = None
-            valid = (word & 1).astype(bool)
-            if not valid.all():
-                self._count("events_invalid", int((~valid).sum()))
-                good = valid
-            if int(x.max()) >= width or int(y.max()) >= height:
-                inside = (x < width) & (y < height)
-                self._count("events_out_of_bounds", int((~inside & valid).sum()))
-                good = inside if good is None else good & inside
-            out = EventChunk(x, y, t, p) if good is None else EventChunk(x[good], y[good], t[good], p[good])
+            out, n_invalid, n_outside = decode_polarity(list(bodies[keep]), headers["number"],
+                                                        headers["capacity"], base)
+            self._count("events_invalid", n_invalid)
+            self._count("events_out_of_bounds", n_outside)
             self._n_polarity_events += len(out)
             bar.update(hi - lo)
-            yield out
+            # Slices of one decoded batch are views: no copy to cut chunks of at most ``chunk`` events.
+            for start in range(0, len(out), chunk):
+                yield out[start : start + chunk]
         bar.close()
 
     # -- frames -------------------------------------------------------------------------------------------

@@ -94,7 +94,7 @@ def _angle(value: float, degree_digits: int) -> tuple[str, bool]:
 
 
 def _utc(t_us: int) -> dt.datetime:
-    return dt.datetime.fromtimestamp(t_us / 1e6, tz=dt.timezone.utc)
+    return dt.datetime.fromtimestamp(t_us / 1e6, tz=dt.timezone.utc)  # noqa: UP017 - Python 3.10 has no dt.UTC
 
 
 def write_nmea(
@@ -107,12 +107,17 @@ def write_nmea(
     void_fixes: int = 3,
     noise_sentences: bool = True,
     gga: bool = True,
+    first_fix_us: int | None = None,
 ) -> Path:
-    """RMC (+ GGA) per fix at the given UTC times (10 ms resolution), after ``void_fixes`` seconds without lock."""
+    """RMC (+ GGA) per fix at the given UTC times (10 ms resolution), after ``void_fixes`` seconds without lock.
+
+    ``first_fix_us`` places the void fixes when ``t_us`` is empty (a file that never gets a fix).
+    """
     lines: list[str] = []
     t_us = np.asarray(t_us, np.int64)
+    first = int(t_us[0]) if len(t_us) else int(first_fix_us or 0)
     for k in range(void_fixes, 0, -1):
-        when = _utc(int(t_us[0]) - k * 1_000_000)
+        when = _utc(first - k * 1_000_000)
         hms = when.strftime("%H%M%S") + f".{when.microsecond // 10_000:02d}"
         lines.append(nmea_sentence(f"GPRMC,{hms},V,,,,,,,{when.strftime('%d%m%y')},,,N"))
         if gga:

@@ -17,6 +17,7 @@ import numpy as np
 
 from evprep.geo import track_from_wgs84, unproject_to_wgs84
 from evprep.recording import RecordingWriter
+from evprep.split_config import SplitConfig
 
 CRS = "EPSG:32618"
 ORIGIN_E, ORIGIN_N = 483_497.0, 4_422_470.0
@@ -133,7 +134,6 @@ def make_tiny_dataset(
     train and test splits with database bins and queries (most with positives), several shards per split.
     """
     from evprep.dataset import build_split
-    from evprep.split_config import build_config
 
     route = route or TinyRoute()
     directory = Path(directory)
@@ -141,13 +141,19 @@ def make_tiny_dataset(
     rec_dir.mkdir(parents=True, exist_ok=True)
     paths = [write_traversal(rec_dir / f"trav{k}.h5", route, seed=seed, traversal=k, laps=laps, frames=frames)
              for k in range(traversals)]
-    cfg = build_config(
+    out = directory / "shards"
+    build_split(paths, out, tiny_config(seed=seed, frames=frames), overwrite=overwrite, progress=False)
+    return out
+
+
+def tiny_config(*, seed: int = 0, frames: bool = True) -> SplitConfig:
+    """The split settings of :func:`make_tiny_dataset` (small cells for a 300 m loop, small shards)."""
+    from evprep.split_config import build_config
+
+    return build_config(
         window="time:100ms", min_events=10, cell_m=30.0, test_fraction=0.3, lambda_m=10.0, delta_m=25.0, phi_m=20.0,
         random_negatives=20, hard_negatives=5, seed=seed, shard_bins=128, frames=frames,
     )
-    out = directory / "shards"
-    build_split(paths, out, cfg, overwrite=overwrite, progress=False)
-    return out
 
 
 def write_straight_drive(

@@ -12,6 +12,7 @@ stored, so tests can compare a conversion with exactly the data that survived th
 
 from __future__ import annotations
 
+import itertools
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -221,8 +222,9 @@ def write_ddd17(
 
     Each packet holds the events of ``packet_us`` (at most ``max_packet_events``) inside one epoch and
     one overflow period; its host stamp is its last event on the host clock plus ``host_delay_us[k]``
-    (USB latency; default 0). Default epochs: one, with the device clock starting 3 s before the first
-    event... shifted so that it wraps (2^31 µs) one second into the drive, exercising the overflow path.
+    (USB latency; default 0; give at least one value per packet). Default epochs: one, starting 3 s
+    before the first event with the device clock 4 s before its 2^31 µs wrap, so every default file
+    exercises the overflow counter about a second into the drive.
     """
     rng = np.random.default_rng(seed)
     if epochs is None:
@@ -243,8 +245,10 @@ def write_ddd17(
         while stop - bounds[-1] > max_packet_events:
             bounds.append(bounds[-1] + max_packet_events)
         bounds.append(stop)
-    packets = list(zip(bounds[:-1], bounds[1:], strict=True))
+    packets = list(itertools.pairwise(bounds))
     delays = np.zeros(len(packets), np.int64) if host_delay_us is None else np.asarray(host_delay_us, np.int64)
+    if len(delays) < len(packets):
+        raise ValueError(f"host_delay_us has {len(delays)} values for {len(packets)} packets")
 
     frames = sorted(frames, key=lambda f: f[0])
     fi = 0

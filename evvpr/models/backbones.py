@@ -41,7 +41,8 @@ def _load_weights(model: nn.Module, path: str) -> None:
 def build_backbone(name: str, in_channels: int, weights: str = "") -> tuple[nn.Module, int]:
     """(module mapping (B, in_channels, H, W) → (B, D, h, w), D)."""
     if name not in FEATURE_DIMS:
-        raise ConfigError(f"unknown backbone {name!r}; expected one of {', '.join(FEATURE_DIMS)}", where="model.backbone")
+        raise ConfigError(f"unknown backbone {name!r}; expected one of {', '.join(FEATURE_DIMS)}",
+                          where="model.backbone")
     model = getattr(torchvision.models, name)(weights=None)
     if weights:
         _load_weights(model, weights)

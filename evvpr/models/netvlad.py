@@ -39,7 +39,8 @@ class NetVLAD(nn.Module):
         return F.normalize(vlad.reshape(batch, -1), p=2, dim=1)
 
     @torch.no_grad()
-    def init_from_descriptors(self, descriptors: np.ndarray, *, seed: int = 0, niter: int = 100) -> float:
+    def init_from_descriptors(self, descriptors: np.ndarray, *, seed: int = 0, niter: int = 100,
+                              nredo: int = 1) -> float:
         """k-means (faiss) on L2-normalised local descriptors (n, D), then the NetVLAD v1 initialisation:
         centres = the k-means centroids, assignment weights = α · normalised centroids with
         α = −log(0.01) / mean(top-1 − top-2 similarity) [ref]. Returns α."""
@@ -49,7 +50,7 @@ class NetVLAD(nn.Module):
         data /= np.maximum(np.linalg.norm(data, axis=1, keepdims=True), 1e-12)
         if data.shape[0] < self.clusters:
             raise ValueError(f"k-means needs at least {self.clusters} local descriptors, got {data.shape[0]}")
-        kmeans = faiss.Kmeans(self.dim, self.clusters, niter=niter, seed=seed, verbose=False, spherical=False)
+        kmeans = faiss.Kmeans(self.dim, self.clusters, niter=niter, nredo=nredo, seed=seed, verbose=False)
         kmeans.train(data)
         centroids = kmeans.centroids.astype(np.float32)
         unit = centroids / np.maximum(np.linalg.norm(centroids, axis=1, keepdims=True), 1e-12)

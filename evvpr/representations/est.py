@@ -58,7 +58,7 @@ def fit_trilinear(mlp: KernelMLP, channels: int, *, steps: int = 1000, points: i
 
 class EST(nn.Module):
     def __init__(self, sensor_size: tuple[int, int], channels: int = 9, *, kernel: str = "table",
-                 table_resolution: int = 64, learnable: bool = True, init_steps: int = 1000):
+                 table_resolution: int = 256, learnable: bool = True, init_steps: int = 1000):
         super().__init__()
         if kernel not in ("table", "direct"):
             raise ValueError(f"kernel must be 'table' or 'direct', got {kernel!r}")

@@ -336,8 +336,8 @@ def test_v2e_hdf5_layout(tmp_path) -> None:  # type: ignore[no-untyped-def]
     assert rows[:, 1].tolist() == [1, 2, 3]
     assert rows[:, 2].tolist() == [4, 5, 6]
     assert rows[:, 3].tolist() == [1, 0, 1]
-    # float32 seconds × 1e6, truncated: 16.777217 s cannot be held by float32 (step 2 µs there).
-    assert rows[:, 0].tolist() == [0, 45_000, 16_777_216]
+    # float32 seconds × 1e6: above 2^24 µs float32 has a step of 2 µs, so 16 777 217 µs cannot be stored.
+    assert rows[:, 0].tolist() == [0, 45_000, 16_777_218]
     assert v2e_time_us(np.array([45_000]))[0] == 45_000
 
 

@@ -1,0 +1,69 @@
+import numpy as np
+import pytest
+
+from evprep.synth.traverse import Traversal, TraversalSpec, local_to_wgs84, plan_motion
+from evprep.synth.world import CONDITIONS, Town, make_route
+
+
+@pytest.fixture(scope="module")
+def town():
+    return Town(seed=3, approx_length_m=500)
+
+
+def test_route_is_a_closed_loop_of_the_asked_length():
+    route = make_route(5, 1000)
+    assert np.allclose(route.points[0], route.points[-1])
+    assert 900 < route.length < 1100
+    assert len(route.junction_s) == 12  # the 12 corners of the notched rectangle
+    assert np.all(np.diff(route.junction_s) > 0)
+
+
+def test_the_same_seed_gives_the_same_town(town):
+    other = Town(seed=3, approx_length_m=500)
+    a = town.render(40.0, -1.8, 0.0, CONDITIONS["day"])
+    assert np.array_equal(a, other.render(40.0, -1.8, 0.0, CONDITIONS["day"]))
+
+
+def test_places_look_different_from_each_other_and_alike_across_small_offsets(town):
+    day = CONDITIONS["day"]
+    here = town.render(60.0, -1.8, 0.0, day)
+    nearby = town.render(60.5, -1.6, 0.01, day)  # another traversal passing the same place
+    elsewhere = town.render(260.0, -1.8, 0.0, day)
+    assert np.abs(here - nearby).mean() < 0.5 * np.abs(here - elsewhere).mean()
+
+
+def test_night_is_dark_and_fog_lowers_contrast(town):
+    day = town.render(60.0, -1.8, 0.0, CONDITIONS["day"])
+    night = town.render(60.0, -1.8, 0.0, CONDITIONS["night"])
+    fog = town.render(60.0, -1.8, 0.0, CONDITIONS["fog"])
+    assert np.median(night) < 0.15 * np.median(day)
+    assert fog.std() < day.std()
+
+
+def test_motion_stops_at_junctions_and_covers_the_distance(town):
+    spec = TraversalSpec("t", seed=4, distance_m=300, stop_probability=1.0, render_hz=50)
+    m = plan_motion(town, spec)
+    assert m.s[-1] >= 300 and np.all(np.diff(m.s) >= 0)
+    assert (m.speed < 0.01).sum() > 50  # at least one stop of a second or more at 50 Hz
+    assert m.speed.max() <= spec.cruise_mps * 1.13
+    assert np.all(np.diff(m.t_us) == 20_000)
+
+
+def test_gps_follows_the_route_with_the_asked_noise(town):
+    tr = Traversal(town, TraversalSpec("t", seed=1, distance_m=400, render_hz=50, gps_noise_m=2.0))
+    t, lat, lon = tr.gps()
+    truth_lat, truth_lon = local_to_wgs84(tr.local_positions(t))
+    err_m = np.hypot((lat - truth_lat) * 111_000, (lon - truth_lon) * 85_000)
+    assert 0.5 < np.sqrt(np.mean(err_m**2)) < 5.0
+    assert np.all(np.diff(t) == 200_000)
+
+
+@pytest.mark.slow
+def test_events_and_frames_of_a_short_traversal(town):
+    tr = Traversal(town, TraversalSpec("t", seed=2, distance_m=6, render_hz=100))
+    chunks = list(tr.events())
+    t = np.concatenate([c.t for c in chunks])
+    assert len(t) > 10_000 and np.all(np.diff(t) >= 0)
+    frames = list(tr.aps_frames())
+    assert len(frames) == pytest.approx(tr.duration_s * 20, abs=2)
+    assert frames[0][1].dtype == np.uint8 and frames[0][1].shape == (260, 346)

@@ -1,0 +1,268 @@
+"""`evprep split / stats / verify / plot` through click's CliRunner: exact output, exact errors, exit codes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pandas as pd
+import pytest
+from click.testing import CliRunner
+
+from evprep.cli import main
+from evprep.geo import track_from_local
+from evprep.recording import RecordingWriter
+from evprep.split_config import FIELD_NAMES
+from evprep.synth.dataset import write_straight_drive
+from tests.evprep.split_fixtures import write_hand_made
+
+# The hand-made case (split_fixtures.py) with seed 1 puts cell 0 (road metres 5..95) into the test split.
+HAND_FLAGS = ["--window", "time:1s", "--min-events", "10", "--cell", "100", "--test-fraction", "0.25",
+              "--buffer", "25", "--queries", "b", "--lambda", "12", "--phi", "20", "--random-negatives", "300",
+              "--seed", "1", "--no-frames", "-q"]
+
+
+@pytest.fixture(scope="module")
+def recordings(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    return write_hand_made(tmp_path_factory.mktemp("rec"))
+
+
+@pytest.fixture(scope="module")
+def split_dir(recordings: list[Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("split") / "out"
+    result = CliRunner().invoke(main, ["split", *map(str, recordings), "-o", str(out), *HAND_FLAGS])
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def run(*args: str) -> tuple[int, str]:
+    result = CliRunner().invoke(main, list(args))
+    return result.exit_code, result.output
+
+
+def test_split_prints_the_summary(recordings: list[Path], tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    code, output = run("split", *map(str, recordings), "-o", str(out), *HAND_FLAGS)
+    assert code == 0, output
+    assert output.splitlines() == [
+        f"wrote {out} (2 shards, 62 bins, 124,000 events)",
+        "  train  18 database + 25 queries (9 without a positive within 12 m)",
+        "  test   9 database + 10 queries (0 without a positive within 20 m)",
+        "  buffer 25 m removed 4 training bins; minimum train-test distance 30.0 m",
+        "  dropped gps_gap 3, few_events 1",
+    ]
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["guarantee"]["holds"] is True and manifest["guarantee"]["min_train_test_distance_m"] == 30.0
+    assert manifest["config"]["queries"] == "b" and manifest["config"]["buffer_m"] == 25.0
+    assert [r["name"] for r in manifest["recordings"]] == ["a", "b"]
+    assert sorted(p.name for p in out.iterdir()) == ["manifest.json", "stats.csv", "test", "train"]
+
+
+def test_existing_output_needs_overwrite(recordings: list[Path], split_dir: Path) -> None:
+    code, output = run("split", *map(str, recordings), "-o", str(split_dir), *HAND_FLAGS)
+    assert code == 1
+    assert output == f"Error: {split_dir}: output folder is not empty (use --overwrite to replace a shard directory)\n"
+
+
+def test_overwrite_replaces_a_shard_directory(recordings: list[Path], tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    assert run("split", *map(str, recordings), "-o", str(out), *HAND_FLAGS)[0] == 0
+    code, output = run("split", *map(str, recordings), "-o", str(out), *HAND_FLAGS, "--seed", "0", "--overwrite")
+    assert code == 0, output
+    assert json.loads((out / "manifest.json").read_text())["config"]["seed"] == 0
+    (out / "notes.txt").write_text("mine")
+    code, output = run("split", *map(str, recordings), "-o", str(out), *HAND_FLAGS, "--overwrite")
+    assert code == 1
+    assert output == f"Error: {out}: --overwrite only replaces shard directories; it holds other files (notes.txt)\n"
+
+
+def test_config_file_with_flag_overrides(recordings: list[Path], tmp_path: Path) -> None:
+    toml = tmp_path / "split.toml"
+    toml.write_text('[split]\nwindow = "time:1s"\nmin_events = 10\ncell_m = 100\ntest_fraction = 0.25\n'
+                    'queries = "b"\nlambda_m = 12.0\nseed = 1\nframes = false\nrandom_negatives = 300\n'
+                    '\n[train]\nepochs = 3\n')
+    out = tmp_path / "out"
+    code, output = run("split", *map(str, recordings), "-o", str(out), "--config", str(toml), "--hard-negatives",
+                       "7", "-q")
+    assert code == 0, output
+    cfg = json.loads((out / "manifest.json").read_text())["config"]
+    assert (cfg["window"], cfg["cell_m"], cfg["hard_negatives"], cfg["random_negatives"]) == ("time:1s", 100.0, 7, 300)
+
+
+# -- errors, each before any work ---------------------------------------------------------------------
+
+
+def test_no_recordings(tmp_path: Path) -> None:
+    code, output = run("split", "-o", str(tmp_path / "out"))
+    assert (code, output) == (1, "Error: no recordings given: pass one or more recording files (.h5)\n")
+
+
+def test_missing_and_non_recording_files(tmp_path: Path) -> None:
+    missing = tmp_path / "missing.h5"
+    assert run("split", str(missing), "-o", str(tmp_path / "o")) == (1, f"Error: {missing}: no such file\n")
+    text = tmp_path / "notes.h5"
+    text.write_text("not hdf5")
+    assert run("split", str(text), "-o", str(tmp_path / "o")) == (1, f"Error: {text}: not an HDF5 file (or damaged)\n")
+    other = tmp_path / "other.h5"
+    with h5py.File(other, "w") as h5:
+        h5["x"] = np.arange(3)
+    assert run("split", str(other), "-o", str(tmp_path / "o")) == (
+        1, f"Error: {other}: not an evprep recording (attribute format is None)\n")
+    assert not (tmp_path / "o").exists()
+
+
+def test_recording_without_poses(tmp_path: Path) -> None:
+    path = tmp_path / "noposes.h5"
+    with RecordingWriter(path, sensor_size=(8, 8), source_format="test") as writer:
+        writer.set_poses(track_from_local(np.empty(0, np.int64), np.empty(0), np.empty(0)))
+        writer.commit()
+    code, output = run("split", str(path), "-o", str(tmp_path / "o"))
+    assert (code, output) == (1, f"Error: {path}: poses/t: the recording has no poses: bins cannot be placed "
+                                 "(convert it with GPS or pose data)\n")
+
+
+def test_unknown_config_key_is_named(recordings: list[Path], tmp_path: Path) -> None:
+    toml = tmp_path / "bad.toml"
+    toml.write_text("[split]\ncel_m = 50\n")
+    code, output = run("split", str(recordings[0]), "-o", str(tmp_path / "o"), "--config", str(toml))
+    assert (code, output) == (1, f"Error: {toml}: [split]: unknown key 'cel_m'; known keys: {', '.join(FIELD_NAMES)}\n")
+    top = tmp_path / "top.toml"
+    top.write_text('lambda_m = "ten"\n')
+    code, output = run("split", str(recordings[0]), "-o", str(tmp_path / "o"), "--config", str(top))
+    assert (code, output) == (1, f"Error: {top}: top level: lambda_m must be a number, got 'ten'\n")
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--lambda", "30"], "lambda_m (30 m) must be smaller than delta_m (25 m): a potential positive cannot also "
+                             "be a negative"),
+        (["--lambda", "25"], "lambda_m (25 m) must be smaller than delta_m (25 m): a potential positive cannot also "
+                             "be a negative"),
+        (["--buffer", "10"], "buffer_m (10 m) must be at least delta_m (25 m), otherwise a test place can be within "
+                             "delta of a training place"),
+        (["--window", "time:fast"], "window 'time:fast': expected a duration such as 50ms, 0.5s or 20000us"),
+        (["--window", "frames:3"], "window 'frames:3': expected time:<duration> (e.g. time:50ms) or count:<events>"),
+        (["--stride", "distance:-2m"], "stride 'distance:-2m': expected distance:<metres>m with a positive distance, "
+                                       "e.g. 2m"),
+        (["--stride", "count:10"], "stride 'count:10': a count stride needs a count window, the window is "
+                                   "'time:50ms'"),
+        (["--queries", "random:1.5"], "queries 'random:1.5': expected random:<fraction> with 0 < fraction < 1"),
+        (["--test-fraction", "0"], "test_fraction must be between 0 and 1 (exclusive), got 0.0"),
+        (["--max-gps-gap", "soon"], "--max-gps-gap 'soon': expected a duration such as 50ms, 0.5s or 20000us"),
+    ],
+)
+def test_contradicting_options(recordings: list[Path], tmp_path: Path, flags: list[str], message: str) -> None:
+    code, output = run("split", *map(str, recordings), "-o", str(tmp_path / "o"), *flags)
+    assert (code, output) == (1, f"Error: {message}\n")
+    assert not (tmp_path / "o").exists()
+
+
+def test_query_glob_must_match_some_but_not_all(recordings: list[Path], tmp_path: Path) -> None:
+    code, output = run("split", *map(str, recordings), "-o", str(tmp_path / "o"), "--queries", "night*")
+    assert (code, output) == (1, "Error: --queries 'night*' matches none of the recordings (a, b)\n")
+    code, output = run("split", *map(str, recordings), "-o", str(tmp_path / "o"), "--queries", "*")
+    assert (code, output) == (1, "Error: --queries '*' matches every recording: no database would be left\n")
+
+
+def test_a_split_that_leaves_the_test_set_empty(recordings: list[Path], tmp_path: Path) -> None:
+    code, output = run("split", *map(str, recordings), "-o", str(tmp_path / "o"), "--cell", "5000", "--window",
+                       "time:1s", "-q")
+    assert (code, output) == (1, "Error: all 66 bins fall into 1 cell(s): no train/test split is possible "
+                                 "(use a smaller --cell)\n")
+    assert not (tmp_path / "o").exists()
+
+
+def test_recordings_in_different_frames_are_refused(recordings: list[Path], tmp_path: Path) -> None:
+    local = write_straight_drive(tmp_path / "local.h5", length_m=50.0, crs="local")
+    code, output = run("split", str(recordings[0]), str(local), "-o", str(tmp_path / "o"))
+    assert code == 1
+    assert output == ("Error: local: its CRS local differs from EPSG:32618 of the other recordings and cannot be "
+                      "projected into it (a local frame has no geographic coordinates)\n")
+
+
+def test_other_utm_zones_are_projected_into_the_shared_one(tmp_path: Path) -> None:
+    # The same road written once in zone 18 and once in zone 17: the split puts both on zone 18's plane.
+    a = write_straight_drive(tmp_path / "a.h5", length_m=400.0)
+    b = write_straight_drive(tmp_path / "c.h5", length_m=400.0, seed=3)
+    with h5py.File(b, "r+") as h5:
+        from evprep.geo import project_wgs84
+
+        e17, n17 = project_wgs84(h5["poses/lat"][:], h5["poses/lon"][:], "EPSG:32617")
+        h5["poses/easting"][:], h5["poses/northing"][:] = e17, n17
+        h5.attrs["crs"] = "EPSG:32617"
+    c = write_straight_drive(tmp_path / "d.h5", length_m=400.0, seed=4)
+    out = tmp_path / "o"
+    code, output = run("split", str(a), str(b), str(c), "-o", str(out), "--window", "time:1s", "-q")
+    assert code == 0, output
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["crs"] == "EPSG:32618"
+    from evprep.shards import ShardSet
+
+    bins = ShardSet(out).bins
+    east = bins.groupby("recording")["easting"].min()
+    assert abs(east["a"] - east["c"]) < 1.0  # projected, not zone 17's numbers (hundreds of km away)
+
+
+# -- stats, verify, plot ------------------------------------------------------------------------------
+
+
+def test_stats_prints_and_writes_the_table(split_dir: Path, tmp_path: Path) -> None:
+    csv = tmp_path / "stats.csv"
+    code, output = run("stats", str(split_dir), "-o", str(csv))
+    assert code == 0, output
+    lines = output.splitlines()
+    assert lines[0].split()[:8] == ["recording", "total", "db_train", "q_train", "db_test", "q_test",
+                                    "random_negatives", "hard_negatives"]
+    assert lines[1].split()[:8] == ["a", "27", "18", "0", "9", "0", "300", "10"]
+    assert lines[2].split()[:8] == ["b", "35", "0", "25", "0", "10", "300", "10"]
+    assert lines[3].split()[:8] == ["all", "62", "18", "25", "9", "10", "300", "10"]
+    assert lines[-1] == f"wrote {csv}"
+    table = pd.read_csv(csv)
+    assert table["recording"].tolist() == ["a", "b", "all"]
+    assert table.loc[2, "q_train_without_positive"] == 9
+
+
+def test_stats_of_a_folder_without_manifest(tmp_path: Path) -> None:
+    code, output = run("stats", str(tmp_path))
+    assert (code, output) == (1, f"Error: {tmp_path}: no manifest.json: not a complete shard directory (write one "
+                                 "with evprep split)\n")
+
+
+def test_verify_passes_then_catches_a_changed_byte(split_dir: Path, tmp_path: Path) -> None:
+    import shutil
+
+    assert run("verify", str(split_dir)) == (0, "ok: 2 shards match the manifest (62 bins)\n")
+    copy = tmp_path / "copy"
+    shutil.copytree(split_dir, copy)
+    shard = copy / "train/shard-00000.h5"
+    data = bytearray(shard.read_bytes())
+    data[-100] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    code, output = run("verify", str(copy))
+    assert code == 1
+    lines = output.splitlines()
+    assert len(lines) == 2
+    assert lines[0].startswith("MISMATCH train/shard-00000.h5: sha256 ")
+    assert lines[1] == f"Error: {copy}: 1 of 2 shards do not match the manifest"
+    (copy / "test/shard-00000.h5").unlink()
+    code, output = run("verify", str(copy))
+    assert code == 1 and "MISMATCH test/shard-00000.h5: missing" in output
+    assert output.endswith(f"Error: {copy}: 2 of 2 shards do not match the manifest\n")
+
+
+def test_plot_writes_a_png(split_dir: Path, tmp_path: Path) -> None:
+    png = tmp_path / "split.png"
+    assert run("plot", str(split_dir), "-o", str(png)) == (0, f"wrote {png}\n")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    assert not list(tmp_path.glob("*.partial"))
+
+
+def test_every_command_has_help() -> None:
+    for name in ("split", "stats", "verify", "plot"):
+        code, output = run(name, "--help")
+        assert (code == 0 and output.startswith(f"Usage: main {name}")) or output.startswith(f"Usage: evprep {name}")
+        assert main.commands[name].help

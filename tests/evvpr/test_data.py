@@ -1,0 +1,65 @@
+import numpy as np
+import pytest
+import torch
+
+from evprep.shards import ShardSet
+from evvpr.data import Sample, ShardDataset, Tuple, TupleDataset, bin_to_events, collate_samples, collate_tuples
+
+
+def test_bin_to_events_normalises_time_and_polarity():
+    x = np.array([0, 3, 9], dtype=np.uint16)
+    y = np.array([1, 2, 0], dtype=np.uint16)
+    t = np.array([0, 25_000, 50_000], dtype=np.int64)
+    p = np.array([1, 0, 1], dtype=np.uint8)
+    out = bin_to_events(x, y, t, p, 100_000, (8, 4))  # x = 9 is outside an 8-wide sensor: dropped
+    assert out.dtype == np.float32
+    assert out.tolist() == [[0, 1, 0.0, 1], [3, 2, 0.25, -1]]
+    assert bin_to_events(x[:0], y[:0], t[:0], p[:0], 0, (8, 4)).shape == (0, 4)
+    # zero duration: scale by the last event time
+    assert bin_to_events(x[:2], y[:2], t[:2], p[:2], 0, (8, 4))[:, 2].tolist() == [0.0, 1.0]
+
+
+def test_collate_keeps_empty_samples_and_batch_size():
+    a = Sample(0, np.array([[1, 1, 0.5, 1]], dtype=np.float32), None)
+    empty = Sample(1, np.zeros((0, 4), dtype=np.float32), None)
+    c = Sample(2, np.array([[2, 0, 0.1, -1], [3, 0, 0.2, 1]], dtype=np.float32), None)
+    batch = collate_samples([a, empty, c])
+    assert batch.batch_size == 3 and batch.frames is None
+    assert batch.events[:, 4].tolist() == [0, 2, 2]
+    expected = torch.tensor([[1, 1, 0.5, 1], [2, 0, 0.1, -1], [3, 0, 0.2, 1]], dtype=torch.float32)
+    assert torch.equal(batch.events[:, :4], expected)
+    tuples = collate_tuples([[a, c, empty], [c, a]])
+    assert tuples.negatives == (1, 0) and tuples.batch.batch_size == 5
+
+
+def test_shard_dataset_reads_bins(tiny_shards):
+    shards = ShardSet(tiny_shards)
+    ds = ShardDataset(shards, frames=True)
+    assert len(ds) == len(shards.bins)
+    sample = ds[5]
+    n = int(shards.bins["n_events"].iloc[5])
+    assert sample.events.shape == (n, 4)
+    assert 0.0 <= sample.events[:, 2].min() and sample.events[:, 2].max() <= 1.0
+    assert set(np.unique(sample.events[:, 3])) <= {-1.0, 1.0}
+    width, height = shards.sensor_size
+    assert sample.events[:, 0].max() < width and sample.events[:, 1].max() < height
+    assert sample.frame is not None and sample.frame.shape == (height, width) and sample.frame.max() <= 1.0
+    items = TupleDataset(ds, [Tuple(0, 1, (2, 3))])[0]
+    assert [s.index for s in items] == [0, 1, 2, 3]
+
+
+def test_shard_dataset_in_dataloader_workers(tiny_shards):
+    ds = ShardDataset(ShardSet(tiny_shards, verify=False))
+    loader = torch.utils.data.DataLoader(ds, batch_size=4, num_workers=2, collate_fn=collate_samples)
+    batch = next(iter(loader))
+    expected = sum(len(ds[i].events) for i in range(4))
+    assert batch.batch_size == 4 and batch.events.shape == (expected, 5)
+
+
+def test_frames_requested_but_absent(tmp_path):
+    from evprep.synth.dataset import make_tiny_dataset
+
+    pytest.importorskip("h5py")
+    shards = ShardSet(make_tiny_dataset(tmp_path, frames=False))
+    with pytest.raises(ValueError, match="has no frame"):
+        ShardDataset(shards, frames=True)[0]

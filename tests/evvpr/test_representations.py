@@ -1,0 +1,170 @@
+"""Every representation on hand-made events whose grids are worked out by hand (sensor 4×3, C = 3 so the
+time channels sit at t = 0, 0.5, 1)."""
+
+import pytest
+import torch
+
+from evvpr.batch import EventBatch
+from evvpr.config import ModelConfig
+from evvpr.representations import (
+    EST,
+    EventFrame,
+    EventVoxelGrid,
+    FixedEST,
+    FourChannel,
+    Frames,
+    InputTransform,
+    build_representation,
+)
+from evvpr.representations.est import KernelMLP, fit_trilinear
+from evvpr.representations.grid import trilinear_kernel
+
+from .conftest import events
+
+SENSOR = (4, 3)  # width, height
+# ON at (x=1, y=2) t=0.25 in bin 0; OFF at the same pixel t=0.75 in bin 0; ON at (3, 0) t=1 in bin 2.
+# Bins 1 and 3 are empty (batch size 4).
+EVENTS = events((1, 2, 0.25, 1, 0), (1, 2, 0.75, -1, 0), (3, 0, 1.0, 1, 2))
+BATCH = EventBatch(EVENTS, 4)
+
+
+def test_fixed_est_by_hand():
+    grid = FixedEST(SENSOR, channels=3)(BATCH)
+    assert grid.shape == (4, 6, 3, 4)
+    expected = torch.zeros(4, 6, 3, 4)
+    # value t · max(0, 1 − 2|t − c/2|); OFF channels 0..2, ON channels 3..5
+    expected[0, 3, 2, 1] = 0.25 * 0.5  # ON, c = 0
+    expected[0, 4, 2, 1] = 0.25 * 0.5  # ON, c = 1
+    expected[0, 1, 2, 1] = 0.75 * 0.5  # OFF, c = 1
+    expected[0, 2, 2, 1] = 0.75 * 0.5  # OFF, c = 2
+    expected[2, 5, 0, 3] = 1.0  # ON, c = 2, t = 1
+    torch.testing.assert_close(grid, expected)
+    assert grid[1].abs().sum() == 0 and grid[3].abs().sum() == 0  # empty bins
+
+
+def test_evg_ignores_polarity():
+    grid = EventVoxelGrid(SENSOR, channels=3)(BATCH)
+    assert grid.shape == (4, 3, 3, 4)
+    expected = torch.zeros(4, 3, 3, 4)
+    expected[0, 0, 2, 1] = 0.5
+    expected[0, 1, 2, 1] = 0.5 + 0.5  # both events vote into channel 1
+    expected[0, 2, 2, 1] = 0.5
+    expected[2, 2, 0, 3] = 1.0
+    torch.testing.assert_close(grid, expected)
+
+
+def test_event_frame_counts():
+    grid = EventFrame(SENSOR)(EventBatch(torch.cat([EVENTS, events((1, 2, 0.9, 1, 0))]), 4))
+    expected = torch.zeros(4, 2, 3, 4)
+    expected[0, 1, 2, 1] = 2  # two ON
+    expected[0, 0, 2, 1] = 1  # one OFF
+    expected[2, 1, 0, 3] = 1
+    torch.testing.assert_close(grid, expected)
+
+
+def test_four_channel_counts_and_latest_time():
+    grid = FourChannel(SENSOR)(EventBatch(torch.cat([EVENTS, events((1, 2, 0.1, 1, 0))]), 4))
+    assert grid.shape == (4, 4, 3, 4)
+    assert grid[0, 1, 2, 1] == 2 and grid[0, 0, 2, 1] == 1  # counts ON, OFF
+    assert grid[0, 3, 2, 1] == pytest.approx(0.25)  # latest ON: max(0.25, 0.1)
+    assert grid[0, 2, 2, 1] == pytest.approx(0.75)  # latest OFF
+    assert grid[2, 3, 0, 3] == 1.0
+    assert grid.sum() == pytest.approx(2 + 1 + 1 + 0.25 + 0.75 + 1)
+
+
+@pytest.mark.parametrize("rep", [FixedEST(SENSOR, 3), EventVoxelGrid(SENSOR, 3), EventFrame(SENSOR),
+                                 FourChannel(SENSOR), EST(SENSOR, 3, init_steps=0)], ids=type)
+def test_batch_of_empty_bins(rep):
+    grid = rep(EventBatch(events(), 2))
+    assert grid.shape == (2, rep.out_channels, 3, 4)
+    assert grid.abs().sum() == 0
+
+
+def test_trilinear_initialisation():
+    torch.manual_seed(0)
+    mlp = KernelMLP()
+    mse = fit_trilinear(mlp, channels=9)
+    s = torch.linspace(-1, 1, 2001)
+    assert mse < 1e-4
+    assert (mlp(s) - trilinear_kernel(s, 9)).abs().max() < 0.05
+    assert trilinear_kernel(torch.tensor([0.0, 0.0625, 0.125, -0.2]), 9).tolist() == [1.0, 0.5, 0.0, 0.0]
+
+
+def test_learnable_est_starts_close_to_fixed_est():
+    torch.manual_seed(0)
+    est = EST(SENSOR, channels=3)
+    torch.testing.assert_close(est(BATCH), FixedEST(SENSOR, 3)(BATCH), atol=0.03, rtol=0)
+
+
+def random_events(n: int, batch: int, width: int, height: int, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.stack([torch.randint(0, width, (n,), generator=g).float(),
+                        torch.randint(0, height, (n,), generator=g).float(), torch.rand(n, generator=g),
+                        torch.randint(0, 2, (n,), generator=g).float() * 2 - 1,
+                        torch.randint(0, batch, (n,), generator=g).float()], dim=1)
+
+
+@pytest.mark.parametrize("trained", [False, True], ids=["random-mlp", "trilinear-mlp"])
+def test_fast_est_equals_direct_within_tolerance(trained):
+    """Stated tolerance: grids within 1e-3 of the largest grid value, MLP gradients within 2 % of the largest
+    gradient entry (table resolution 256 per channel spacing, the default)."""
+    batch = EventBatch(random_events(20_000, 3, 16, 12), 3)
+    torch.manual_seed(3)
+    direct = EST((16, 12), 9, kernel="direct", init_steps=200 if trained else 0)
+    fast = EST((16, 12), 9, kernel="table", init_steps=0)
+    fast.load_state_dict(direct.state_dict())
+    g_direct, g_fast = direct(batch), fast(batch)
+    scale = g_direct.abs().max()
+    assert scale > 0
+    assert (g_direct - g_fast).abs().max() / scale < 1e-3
+    weights = torch.randn_like(g_direct)
+    (g_direct * weights).sum().backward()
+    (g_fast * weights).sum().backward()
+    for p_direct, p_fast in zip(direct.mlp.parameters(), fast.mlp.parameters(), strict=True):
+        assert p_fast.grad is not None and p_fast.grad.abs().sum() > 0
+        assert (p_direct.grad - p_fast.grad).abs().max() / p_direct.grad.abs().max() < 2e-2
+
+
+def test_est_single_event_matches_its_kernel():
+    torch.manual_seed(0)
+    est = EST(SENSOR, 3, init_steps=0)
+    grid = est(EventBatch(events((2, 1, 0.6, -1, 0)), 1))
+    t = torch.tensor(0.6)
+    with torch.no_grad():
+        expected = [float(t * est.mlp(t - c / 2)) for c in range(3)]
+    assert grid[0, :3, 1, 2].tolist() == pytest.approx(expected, abs=1e-4)
+    assert grid[0, 3:].abs().sum() == 0  # nothing in the ON plane
+
+
+def test_reference_input_crops_centre_square_and_resizes_to_224():
+    grid = torch.arange(346, dtype=torch.float32).expand(1, 2, 260, 346).contiguous()
+    out = InputTransform(ModelConfig(input="reference"), (346, 260))(grid)
+    assert out.shape == (1, 2, 224, 224)
+    assert out[0, 0, 0, 0] == 43  # (346 − 260) / 2 columns cropped on the left
+    assert out[0, 0, 0, -1] <= 43 + 259
+
+
+def test_custom_crop_and_resize():
+    grid = torch.zeros(1, 1, 6, 8)
+    cfg = ModelConfig(input="custom", crop="4x6", resize="2x3")
+    assert InputTransform(cfg, (8, 6))(grid).shape == (1, 1, 2, 3)
+    assert InputTransform(ModelConfig(input="custom"), (8, 6))(grid).shape == (1, 1, 6, 8)
+    from evprep.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="model.crop: crop 7x6 is larger than the sensor 6x8"):
+        InputTransform(ModelConfig(input="custom", crop="7x6"), (8, 6))
+
+
+def test_frames_representation():
+    rep = Frames(SENSOR)
+    frames = torch.rand(2, 3, 4)
+    assert torch.equal(rep(EventBatch(events(), 2, frames))[:, 0], frames)
+    with pytest.raises(ValueError, match="needs a batch with frames"):
+        rep(EventBatch(events(), 2))
+
+
+@pytest.mark.parametrize(("name", "channels"), [("est", 6), ("est-fixed", 6), ("evg", 3), ("ef", 2), ("4ch", 4),
+                                                ("frames", 1)])
+def test_build_representation(name, channels):
+    rep = build_representation(ModelConfig(representation=name, channels=3), SENSOR, init_steps=0)
+    assert rep.out_channels == channels
