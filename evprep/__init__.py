@@ -12,6 +12,7 @@ from evprep.geo import PoseTrack
 from evprep.recording import Recording, RecordingWriter
 
 __all__ = [
+    "BinData",
     "ConfigError",
     "EventChunk",
     "EvprepError",
@@ -20,7 +21,17 @@ __all__ = [
     "Recording",
     "RecordingWriter",
     "ShardError",
+    "ShardSet",
     "SourceError",
     "SplitError",
     "__version__",
 ]
+
+
+def __getattr__(name: str) -> object:
+    # The shard reader pulls in pandas; import it only when asked for.
+    if name in ("ShardSet", "BinData"):
+        from evprep import shards
+
+        return getattr(shards, name)
+    raise AttributeError(f"module 'evprep' has no attribute {name!r}")

@@ -163,9 +163,12 @@ def bin_ranges(
             starts = distance_anchors(track, stride.value, max_gap_us)
             starts = starts[(starts >= t_first) & (starts + window.value <= t_last + 1)]
         ends = starts + window.value
-        ev_lo = count_before(_time_blocks(rec), starts)
-        ev_hi = count_before(_time_blocks(rec), ends)
-        return starts, ends, ev_lo, ev_hi
+        # Starts and ends in one pass over the file (both are sorted; their union needs sorting).
+        edges = np.concatenate([starts, ends])
+        order = np.argsort(edges, kind="stable")
+        found = np.empty(len(edges), np.int64)
+        found[order] = count_before(_time_blocks(rec), edges[order])
+        return starts, ends, found[: len(starts)], found[len(starts) :]
     size = window.value
     if stride.kind == "count":
         ev_lo = np.arange(0, n - size + 1, int(stride.value), dtype=np.int64)

@@ -75,6 +75,10 @@ def info(file: Path, as_json: bool) -> None:
 
     from evprep.info import format_summary, recording_summary
 
+    if file.is_dir():  # a shard directory written by evprep split
+        from evprep.cli_split import echo_shard_dir_info
+
+        return echo_shard_dir_info(file, as_json)
     summary = recording_summary(existing_file(file, "recording file"))
     if as_json:
         click.echo(json.dumps(summary, indent=2))

@@ -24,6 +24,20 @@ def _seconds(value: str | None) -> float | None:
     return parse_duration_us(value, what="--max-gps-gap") / 1e6
 
 
+def echo_shard_dir_info(directory: Path, as_json: bool) -> None:
+    """``evprep info DIR`` for a shard directory (the manifest's summary; checksums are verify's job)."""
+    import json
+
+    from evprep.stats import format_shard_dir_summary, shard_dir_summary
+
+    summary = shard_dir_summary(directory)
+    if as_json:
+        click.echo(json.dumps(summary, indent=2))
+    else:
+        for line in format_shard_dir_summary(summary):
+            click.echo(line)
+
+
 @click.command("split")
 @click.argument("recordings", nargs=-1, type=click.Path(path_type=Path))
 @click.option("-o", "--output", required=True, type=click.Path(file_okay=False, path_type=Path),
@@ -49,6 +63,8 @@ def _seconds(value: str | None) -> float | None:
 @click.option("--seed", type=int, help="Seed of the cell and role choices.  [default: 0]")
 @click.option("--shard-bins", type=int, help="Bins per shard at most.  [default: 2048]")
 @click.option("--shard-mb", type=float, help="Shard size at most (MB, uncompressed).  [default: 512]")
+@click.option("--shard-codec", help="HDF5 codec of the shards: none (fastest reads), lzf, gzip-*, blosc-*.  "
+              "[default: none]")
 @click.option("--frames/--no-frames", default=None,
               help="Store the intensity frame nearest each bin (when every recording has frames).  [default: on]")
 @overwrite_option
@@ -58,8 +74,8 @@ def split_cmd(
     min_events: int | None, max_gps_gap: str | None, min_speed: float | None, cell: float | None,
     test_fraction: float | None, buffer: float | None, queries: str | None, lambda_m: float | None,
     delta_m: float | None, phi_m: float | None, random_negatives: int | None, hard_negatives: int | None,
-    seed: int | None, shard_bins: int | None, shard_mb: float | None, frames: bool | None, overwrite: bool,
-    quiet: bool,
+    seed: int | None, shard_bins: int | None, shard_mb: float | None, shard_codec: str | None, frames: bool | None,
+    overwrite: bool, quiet: bool,
 ) -> None:
     """Bin recordings, split them into geographically separate train/test sets, write shards."""
     from evprep.dataset import build_split
@@ -71,7 +87,8 @@ def split_cmd(
         config_file, window=window, stride=stride, min_events=min_events, max_gps_gap_s=_seconds(max_gps_gap),
         min_speed_mps=min_speed, cell_m=cell, test_fraction=test_fraction, buffer_m=buffer, queries=queries,
         lambda_m=lambda_m, delta_m=delta_m, phi_m=phi_m, random_negatives=random_negatives,
-        hard_negatives=hard_negatives, seed=seed, shard_bins=shard_bins, shard_mb=shard_mb, frames=frames,
+        hard_negatives=hard_negatives, seed=seed, shard_bins=shard_bins, shard_mb=shard_mb, shard_codec=shard_codec,
+        frames=frames,
     )
     summary = build_split(list(recordings), output, cfg, overwrite=overwrite, progress=not quiet)
     for line in summary.lines():
@@ -99,15 +116,20 @@ def stats_cmd(directory: Path, output: Path | None) -> None:
 @shard_dir_argument
 def verify_cmd(directory: Path) -> None:
     """Re-check every shard's size and sha256 against the manifest; exit 1 on any mismatch."""
-    from evprep.shards import check_shards, read_manifest
+    from evprep.shards import check_shards, read_manifest, unlisted_shards
 
     manifest = read_manifest(directory)
     problems = check_shards(directory, manifest)
+    extra = unlisted_shards(directory, manifest)
     n = len(manifest["shards"])
+    for line in problems:
+        click.echo(f"MISMATCH {line}")
+    for name in extra:
+        click.echo(f"EXTRA {name}: not listed in the manifest")
     if problems:
-        for line in problems:
-            click.echo(f"MISMATCH {line}")
         raise ShardError(f"{len(problems)} of {n} shards do not match the manifest", path=directory)
+    if extra:
+        raise ShardError(f"{len(extra)} file(s) in the shard folders are not listed in the manifest", path=directory)
     click.echo(f"ok: {n} shards match the manifest ({sum(s['bins'] for s in manifest['shards']):,} bins)")
 
 

@@ -60,7 +60,8 @@ class SplitSummary:
             f"  test   {c['db_test']:,} database + {c['q_test']:,} queries "
             f"({c['q_test_without_positive']:,} without a positive within {m['thresholds']['phi_m']:g} m)",
             f"  buffer {g['buffer_m']:g} m removed {c['buffer_removed']:,} training bins; "
-            f"minimum train-test distance {g['min_train_test_distance_m']:.1f} m",
+            + (f"minimum train-test distance {g['min_train_test_distance_m']:.1f} m"
+               if g["min_train_test_distance_m"] is not None else "no training split"),
             "  dropped " + (", ".join(f"{k} {v:,}" for k, v in c["dropped"].items() if v) or "nothing"),
         ]
 
@@ -95,6 +96,7 @@ def _open_all(paths: Sequence[Path]) -> list[Recording]:
 def shared_tracks(recs: Sequence[Recording]) -> tuple[str, dict[str, PoseTrack]]:
     """Every recording's track on one plane: the most common CRS; other UTM zones are re-projected from lat/lon."""
     tracks = {r.name: r.poses() for r in recs}
+    paths = {r.name: r.path for r in recs}
     crss = [t.crs for t in tracks.values()]
     target = max(sorted(set(crss)), key=crss.count)
     out: dict[str, PoseTrack] = {}
@@ -105,7 +107,7 @@ def shared_tracks(recs: Sequence[Recording]) -> tuple[str, dict[str, PoseTrack]]
         if LOCAL_CRS in (track.crs, target) or np.isnan(track.lat).any():
             raise SplitError(
                 f"its CRS {track.crs} differs from {target} of the other recordings and cannot be projected "
-                "into it (a local frame has no geographic coordinates)", path=name)
+                "into it (a local frame has no geographic coordinates)", path=paths[name])
         e, n = project_wgs84(track.lat, track.lon, target)
         out[name] = PoseTrack(t=track.t, easting=e, northing=n, lat=track.lat, lon=track.lon, alt=track.alt,
                               crs=target)
@@ -152,20 +154,18 @@ def _concat(all_bins: list[RecordingBins]) -> pd.DataFrame:
 
 def build_split(
     recordings: Sequence[Path], output: Path, cfg: SplitConfig, *, overwrite: bool = False, progress: bool = True,
-    codec: str | None = None,
 ) -> SplitSummary:
     """Write a shard directory from recording files; see the module docstring for the order of things."""
     output = Path(output)
     recs = _open_all(list(recordings))
     try:
-        return _build(recs, output, cfg, overwrite=overwrite, progress=progress, codec=codec)
+        return _build(recs, output, cfg, overwrite=overwrite, progress=progress)
     finally:
         for rec in recs:
             rec.close()
 
 
-def _build(recs: list[Recording], output: Path, cfg: SplitConfig, *, overwrite: bool, progress: bool,
-           codec: str | None) -> SplitSummary:
+def _build(recs: list[Recording], output: Path, cfg: SplitConfig, *, overwrite: bool, progress: bool) -> SplitSummary:
     names = [r.name for r in recs]
     sizes = {r.sensor_size for r in recs}
     if len(sizes) > 1:
@@ -205,7 +205,7 @@ def _build(recs: list[Recording], output: Path, cfg: SplitConfig, *, overwrite: 
     kept = table[table["split"] != REMOVED].sort_values(["split", "rec", "t_start"], kind="stable")
     kept = kept.reset_index(drop=True)
     kept["id"] = np.arange(len(kept), dtype=np.int64)
-    shards = _write_shards(recs, kept, output, cfg, sensor_size, use_frames, progress, codec)
+    shards = _write_shards(recs, kept, output, cfg, sensor_size, use_frames, progress)
 
     from evprep.stats import stats_from_parts, write_stats
 
@@ -227,7 +227,8 @@ def _build(recs: list[Recording], output: Path, cfg: SplitConfig, *, overwrite: 
         "guarantee": {
             "statement": "no test bin lies within buffer_m of any training bin",
             "buffer_m": cfg.buffer,
-            "min_train_test_distance_m": result.min_distance_m,
+            # null when there is no training split (test_fraction = 1): nothing to keep apart.
+            "min_train_test_distance_m": result.min_distance_m if np.isfinite(result.min_distance_m) else None,
             "holds": result.guarantee_holds,
         },
         "cells": {"cell_m": cfg.cell_m,
@@ -296,16 +297,15 @@ class EventBlocks:
 
 
 def _write_shards(recs: list[Recording], kept: pd.DataFrame, output: Path, cfg: SplitConfig,
-                  sensor_size: tuple[int, int], use_frames: bool, progress: bool, codec: str | None) -> list[ShardInfo]:
-    from evprep.shards import DEFAULT_SHARD_CODEC
-
+                  sensor_size: tuple[int, int], use_frames: bool, progress: bool) -> list[ShardInfo]:
     width, height = sensor_size
     frame_bytes = width * height if use_frames else 0
     infos: list[ShardInfo] = []
     names = [r.name for r in recs]
     bar = tqdm(total=len(kept), desc="writing shards", unit="bin", disable=not progress)
     for split_code, split_name in ((TRAIN, SPLITS[0]), (TEST, SPLITS[1])):
-        blocks = [EventBlocks(r) for r in recs]
+        # Bins come grouped by recording, so one recording's read block is alive at a time (bounded memory).
+        blocks: EventBlocks | None = None
         part = kept[kept["split"] == split_code]
         cols = {c: part[c].to_numpy() for c in ("rec", "t_start", "t_end", "ev_lo", "ev_hi", "easting",
                                                   "northing", "lat", "lon", "frame_index", "id", "role",
@@ -315,10 +315,12 @@ def _write_shards(recs: list[Recording], kept: pd.DataFrame, output: Path, cfg: 
         for index, sl in enumerate(groups):
             writer = ShardWriter(output, shard_name(split_name, index), split=split_name, sensor_size=sensor_size,
                                  config_hash=cfg.hash(), with_frames=use_frames,
-                                 codec=codec or DEFAULT_SHARD_CODEC)
+                                 codec=cfg.shard_codec)
             for i in range(sl.start, sl.stop):
                 rec = recs[int(cols["rec"][i])]
-                chunk = blocks[int(cols["rec"][i])].get(int(cols["ev_lo"][i]), int(cols["ev_hi"][i]))
+                if blocks is None or blocks.rec is not rec:
+                    blocks = EventBlocks(rec)
+                chunk = blocks.get(int(cols["ev_lo"][i]), int(cols["ev_hi"][i]))
                 t_start = int(cols["t_start"][i])
                 writer.add_bin(
                     id=int(cols["id"][i]), recording=names[int(cols["rec"][i])], role=int(cols["role"][i]),

@@ -50,8 +50,10 @@ def plot_split(manifest: dict[str, Any], bins: pd.DataFrame, output: str | os.Pa
     for r_index, recording in enumerate(recordings):
         ax.scatter([], [], c="grey", marker=MARKERS[r_index % len(MARKERS)], s=30, label=recording)
     g = manifest["guarantee"]
+    dmin = g["min_train_test_distance_m"]
     ax.set_title(title or (f"{len(bins):,} bins, cells {cell:g} m, buffer {g['buffer_m']:g} m, "
-                           f"min train-test distance {g['min_train_test_distance_m']:.1f} m"), fontsize=10)
+                           + (f"min train-test distance {dmin:.1f} m" if dmin is not None else "test only")),
+                 fontsize=10)
     ax.set_xlabel(f"easting (m, {manifest['crs']})")
     ax.set_ylabel("northing (m)")
     ax.ticklabel_format(useOffset=False, style="plain")

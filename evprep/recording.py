@@ -139,7 +139,8 @@ class RecordingWriter:
         kw = self.codec.dataset_kwargs()
         ev = self._h5.create_group("events")
         for name, dtype in (("x", "<u2"), ("y", "<u2"), ("t", "<i8"), ("p", "u1")):
-            ev.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dtype, chunks=(EVENT_CHUNK_ELEMENTS,), **kw)
+            ev.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dtype, chunks=(EVENT_CHUNK_ELEMENTS,),
+                              track_times=False, **kw)
 
     # -- events ---------------------------------------------------------------------------------
     def add_events(self, chunk: EventChunk) -> None:
@@ -204,9 +205,9 @@ class RecordingWriter:
             grp = self._h5.create_group("frames")
             grp.create_dataset(
                 "image", shape=(0, height, width), maxshape=(None, height, width), dtype="u1",
-                chunks=(1, height, width), **self.codec.dataset_kwargs(),
+                chunks=(1, height, width), track_times=False, **self.codec.dataset_kwargs(),
             )
-            grp.create_dataset("t", shape=(0,), maxshape=(None,), dtype="<i8", chunks=(4096,))
+            grp.create_dataset("t", shape=(0,), maxshape=(None,), dtype="<i8", chunks=(4096,), track_times=False)
         grp = self._h5["frames"]
         m = len(t)
         grp["image"].resize((self._n_frames + m, height, width))
@@ -222,7 +223,7 @@ class RecordingWriter:
             if name in grp:
                 del grp[name]
             data = getattr(track, name)
-            grp.create_dataset(name, data=np.asarray(data, np.int64 if name == "t" else np.float64))
+            grp.create_dataset(name, data=np.asarray(data, np.int64 if name == "t" else np.float64), track_times=False)
         self._h5.attrs["crs"] = track.crs
         self._has_poses = True
 
@@ -242,8 +243,8 @@ class RecordingWriter:
             raise ValueError("a recording needs poses before commit")
         self._flush_events(final=True)
         t_rel_offset = self._t_offset if self._t_offset is not None else 0
-        self._h5.create_dataset("t_offset", data=np.int64(t_rel_offset))
-        self._h5.create_dataset("ms_to_idx", data=self._ms.finish())
+        self._h5.create_dataset("t_offset", data=np.int64(t_rel_offset), track_times=False)
+        self._h5.create_dataset("ms_to_idx", data=self._ms.finish(), track_times=False)
         self._h5.attrs["counts"] = json.dumps(self._counts, sort_keys=True)
         self._h5.close()
         self._closed = True

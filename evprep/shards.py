@@ -299,6 +299,17 @@ def check_shards(directory: str | os.PathLike[str], manifest: dict[str, Any]) ->
     return problems
 
 
+def unlisted_shards(directory: str | os.PathLike[str], manifest: dict[str, Any]) -> list[str]:
+    """Shard files (and leftover ``.partial`` files) in the split folders that the manifest does not list."""
+    directory = Path(directory)
+    listed = {entry["path"] for entry in manifest["shards"]}
+    found = []
+    for split in SPLITS:
+        if (directory / split).is_dir():
+            found += [f"{split}/{p.name}" for p in sorted((directory / split).iterdir()) if p.is_file()]
+    return [name for name in found if name not in listed]
+
+
 # -- reading ----------------------------------------------------------------------------------------
 
 BIN_COLUMNS = ("id", "split", "role", "recording", "t_start", "t_end", "easting", "northing", "lat", "lon",
@@ -491,7 +502,7 @@ class _OpenShard:
         self.h5.close()
 
 
-def split_bins(bins: pd.DataFrame, split: str, role: int | None = None) -> pd.DataFrame:
+def select_bins(bins: pd.DataFrame, split: str, role: int | None = None) -> pd.DataFrame:
     """Rows of one split (and role) — a convenience for users of :attr:`ShardSet.bins`."""
     mask = bins["split"] == split
     if role is not None:

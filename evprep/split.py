@@ -43,6 +43,8 @@ def choose_test_cells(cells: np.ndarray, test_fraction: float, seed: int) -> tup
     Raises :class:`SplitError` when fewer than two cells hold bins (no split is possible).
     """
     unique, counts = np.unique(cells, axis=0, return_counts=True)
+    if test_fraction >= 1.0:  # evaluation-only dataset: no training split, nothing to keep apart
+        return unique, np.ones(len(unique), bool)
     if len(unique) < 2:
         raise SplitError(
             f"all {len(cells)} bins fall into {len(unique)} cell(s): no train/test split is possible "
@@ -123,7 +125,7 @@ class SplitResult:
 
     @property
     def guarantee_holds(self) -> bool:
-        return self.min_distance_m >= self.buffer_m
+        return self.min_distance_m >= self.buffer_m  # inf (holds) when one split is empty
 
 
 def split_bins(
@@ -149,7 +151,7 @@ def split_bins(
     _, inverse = np.unique(cells, axis=0, return_inverse=True)
     is_test = cell_is_test[inverse.ravel()]
     labels = apply_buffer(xy, is_test, buffer_m)
-    if not (labels == TRAIN).any():
+    if test_fraction < 1.0 and not (labels == TRAIN).any():
         raise SplitError(f"the {buffer_m:g} m buffer around the test cells removes every training bin "
                          "(use a larger --cell or a smaller --test-fraction)")
     kind, fraction, pattern = queries

@@ -56,7 +56,7 @@ class SplitConfig:
     max_gps_gap_s: float = 2.0
     min_speed_mps: float = 0.0  # 0 keeps standstill bins
     cell_m: float = 100.0
-    test_fraction: float = 0.2
+    test_fraction: float = 0.2  # 1.0 = everything is test (an evaluation-only dataset, as DDD17 in the paper)
     buffer_m: float | None = None  # None = delta_m
     queries: str = "random:0.25"
     lambda_m: float = 10.0
@@ -67,6 +67,7 @@ class SplitConfig:
     seed: int = 0
     shard_bins: int = 2048
     shard_mb: float = 512.0
+    shard_codec: str = "none"  # uncompressed reads fastest (docs/split.md); blosc-lz4 is ~3x smaller on disk
     frames: bool = True
 
     # -- derived, parsed values ------------------------------------------------------------------
@@ -180,8 +181,8 @@ def validate(cfg: SplitConfig) -> SplitConfig:
         raise ConfigError(f"min_speed_mps must be 0 or more, got {cfg.min_speed_mps}")
     if not cfg.cell_m > 0:
         raise ConfigError(f"cell_m must be positive, got {cfg.cell_m}")
-    if not 0.0 < cfg.test_fraction < 1.0:
-        raise ConfigError(f"test_fraction must be between 0 and 1 (exclusive), got {cfg.test_fraction}")
+    if not 0.0 < cfg.test_fraction <= 1.0:
+        raise ConfigError(f"test_fraction must be more than 0 and at most 1 (1 = test only), got {cfg.test_fraction}")
     for name in ("lambda_m", "delta_m", "phi_m"):
         if not getattr(cfg, name) > 0:
             raise ConfigError(f"{name} must be positive, got {getattr(cfg, name)}")
@@ -203,6 +204,10 @@ def validate(cfg: SplitConfig) -> SplitConfig:
         )
     if cfg.shard_bins < 1 or not cfg.shard_mb > 0:
         raise ConfigError("shard_bins and shard_mb must be positive")
+    from evprep.recording import CODECS
+
+    if cfg.shard_codec not in CODECS:
+        raise ConfigError(f"shard_codec {cfg.shard_codec!r}: choose one of {', '.join(CODECS)}")
     return cfg
 
 
@@ -247,7 +252,11 @@ def load_toml(path: str | os.PathLike[str]) -> dict[str, Any]:
             raise ConfigError("'split' must be a table", path=path)
         section, where = data["split"], "[split]"
     else:
-        section, where = data, "top level"
+        # Tables at the top level belong to other tools sharing the file (the trainer's [model], [train]…).
+        section = {k: v for k, v in data.items() if not isinstance(v, dict)}
+        where = "top level"
+        if not section:
+            raise ConfigError("has no [split] table and no split keys at the top level", path=path)
     try:
         return _check_types(section, where)
     except ConfigError as err:

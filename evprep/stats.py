@@ -95,3 +95,51 @@ def write_stats(table: pd.DataFrame, path: str | os.PathLike[str]) -> Path:
     table.to_csv(tmp, index=False, float_format="%.3f")
     os.replace(tmp, path)
     return path
+
+
+def shard_dir_summary(directory: str | os.PathLike[str]) -> dict[str, Any]:
+    """What ``evprep info DIR`` shows for a shard directory (from the manifest only: fast, no hashing)."""
+    from evprep.shards import read_manifest
+
+    m = read_manifest(directory)
+    c = m.get("counts", {})
+    g = m.get("guarantee", {})
+    return {
+        "path": str(directory),
+        "format_version": m["format_version"],
+        "evprep_version": m.get("evprep_version"),
+        "recordings": [r["name"] for r in m.get("recordings", [])],
+        "sensor_size": m["sensor_size"],
+        "crs": m["crs"],
+        "has_frames": m.get("has_frames", False),
+        "config": m.get("config", {}),
+        "thresholds": m["thresholds"],
+        "shards": {split: sum(1 for s in m["shards"] if s["split"] == split) for split in ("train", "test")},
+        "bytes": sum(int(s.get("bytes", 0)) for s in m["shards"]),
+        "counts": c,
+        "guarantee": g,
+    }
+
+
+def format_shard_dir_summary(s: dict[str, Any]) -> list[str]:
+    c, g, t, cfg = s["counts"], s["guarantee"], s["thresholds"], s["config"]
+    width, height = s["sensor_size"]
+    dmin = g.get("min_train_test_distance_m")
+    lines = [
+        f"{s['path']} (shard directory)",
+        f"  recordings  {len(s['recordings'])}: {', '.join(s['recordings'])}",
+        f"  sensor      {width} x {height}" + (", with frames" if s["has_frames"] else ""),
+        f"  crs         {s['crs']}",
+        f"  bins        window {cfg.get('window')}, stride {cfg.get('stride')}, cells {cfg.get('cell_m')} m",
+        f"  train       {c.get('db_train', 0):,} database + {c.get('q_train', 0):,} queries "
+        f"in {s['shards']['train']} shards",
+        f"  test        {c.get('db_test', 0):,} database + {c.get('q_test', 0):,} queries "
+        f"in {s['shards']['test']} shards",
+        f"  thresholds  lambda {t['lambda_m']:g} m, delta {t['delta_m']:g} m, phi {t['phi_m']:g} m, "
+        f"negatives {t['random_negatives']} random / {t['hard_negatives']} hard",
+        f"  guarantee   no test bin within {g.get('buffer_m', 0):g} m of a training bin: "
+        + ("holds" if g.get("holds") else "DOES NOT HOLD")
+        + (f" (minimum distance {dmin:.1f} m)" if dmin is not None else " (no training split)"),
+        f"  size        {s['bytes'] / 1e6:,.1f} MB",
+    ]
+    return lines

@@ -22,6 +22,7 @@ BACKBONES = ("resnet18", "resnet34", "resnet50", "vgg16", "alexnet")
 class ModelConfig:
     representation: str = "est"
     channels: int = 9  # C time channels of the voxel grids [ref]
+    est_init: str = "exact"  # kernel start: "exact" trilinear (instant) or "regression" onto it (the reference)
     est_kernel: str = "table"  # "table" (fast, interpolated MLP table) or "direct" (MLP per event and channel)
     est_table_size: int = 256  # table entries per channel spacing 1/(C-1) of the fast EST (see est.py)
     # Input geometry: "reference" = the EST reference (centre square crop, nearest resize to 224×224);
@@ -117,6 +118,7 @@ def _check(config: Config) -> Config:
         "model.representation": (m.representation, REPRESENTATIONS),
         "model.backbone": (m.backbone, BACKBONES),
         "model.est_kernel": (m.est_kernel, ("table", "direct")),
+        "model.est_init": (m.est_init, ("exact", "regression")),
         "model.input": (m.input, ("reference", "custom")),
         "model.resize_mode": (m.resize_mode, ("nearest", "bilinear")),
         "mining.distance": (mi.distance, ("l2", "squared")),

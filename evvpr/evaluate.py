@@ -162,7 +162,7 @@ def load_model(run_or_ckpt: Path, sensor_size: tuple[int, int], device: torch.de
     if saved_size != tuple(sensor_size):
         raise ConfigError(f"the model was trained for a {saved_size[0]}x{saved_size[1]} sensor, the shards are "
                           f"{sensor_size[0]}x{sensor_size[1]}", path=path)
-    model = EventVPRNet(config.model, sensor_size, est_init_steps=0)
+    model = EventVPRNet(config.model, sensor_size, init=False)
     model.load_state_dict(payload["model"])
     return model.to(device).eval(), config, path
 

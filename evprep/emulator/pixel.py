@@ -129,6 +129,7 @@ class DvsEmulator:
         self._leak_scale: np.ndarray = np.empty(0, np.float32)
         self._noise_amplitude = 0.0
         self._jitter_pool: np.ndarray = np.empty(0, np.float32)
+        self._xy_tables: tuple[np.ndarray, np.ndarray] | None = None
 
     # -- state ----------------------------------------------------------------------------------
     @property
@@ -312,20 +313,32 @@ class DvsEmulator:
         total = int(kept.sum())
         if total == 0:
             return EventChunk.empty(), kept
-        owner = np.repeat(np.arange(len(pix)), kept)
-        starts = np.cumsum(kept) - kept
-        within = np.arange(total, dtype=np.int64) - starts[owner]
-        substep = first[owner] + within * stride
-        # v2e emits sub-step by sub-step, each block in a random order: sort by (sub-step, random rank).
-        # A random permutation, then a stable (radix) sort by sub-step: uniform order inside each block.
+        # One row per event: the index of its pixel's row, and its sub-step (first kept one plus j·stride).
+        if total == len(pix) and int(kept.max()) == 1:  # one event per pixel (common at high frame rates)
+            owner = np.arange(total)
+            substep = first
+        else:
+            owner = np.repeat(np.arange(len(pix)), kept)
+            starts = np.cumsum(kept) - kept
+            substep = first[owner] + (np.arange(total, dtype=np.int64) - starts[owner]) * stride
+        # v2e emits sub-step by sub-step, each block in a random order. A random permutation followed by a
+        # stable (radix) sort on the sub-step gives exactly that: uniform order inside each block.
         order = self._order_rng.permutation(total)
         if substeps > 1:
             key = substep[order].astype(np.uint16 if substeps < 1 << 16 else np.int64)
             order = order[np.argsort(key, kind="stable")]
-        owner, substep = owner[order], substep[order]
-        flat = pix[owner]
-        t = t_prev + (substep * dt_us) // substeps
-        return EventChunk.from_arrays(flat % self.width, flat // self.width, t, polarity[owner]), kept
+        owner = owner[order]
+        ev_pix = pix[owner]
+        # Sub-step times as a table (M + 1 values) instead of a division per event.
+        times = t_prev + (np.arange(substeps + 1, dtype=np.int64) * dt_us) // substeps
+        x_of, y_of = self._pixel_xy()
+        return EventChunk(x_of[ev_pix], y_of[ev_pix], times[substep[order]], polarity[owner]), kept
+
+    def _pixel_xy(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._xy_tables is None:
+            flat = np.arange(self._n)
+            self._xy_tables = ((flat % self.width).astype(np.uint16), (flat // self.width).astype(np.uint16))
+        return self._xy_tables
 
     # -- ESIM timing: every crossing at its own linearly interpolated time ----------------------
     def _esim_events(
@@ -391,11 +404,15 @@ class DvsEmulator:
         t_b = b_first[owner_b] + (skip[owner_b] + within_b * stride[owner_b]) * b_step[owner_b]
         owner = np.concatenate([owner_a, owner_b])
         t_rel = np.concatenate([t_a, t_b]) - t_prev_rel
-        t_int = t_prev + np.clip(np.floor(t_rel), 0, dt_us).astype(np.int64)
-        order = np.lexsort((self._order_rng.permutation(total), t_int))
-        owner, t_int = owner[order], t_int[order]
-        flat = pix[owner]
-        return EventChunk.from_arrays(flat % self.width, flat // self.width, t_int, polarity[owner]), kept
+        offset = np.clip(np.floor(t_rel), 0, dt_us).astype(np.uint16 if dt_us < 1 << 16 else np.int64)
+        # Time order with a random tie-break: a random permutation, then a stable sort on the time.
+        order = self._order_rng.permutation(total)
+        order = order[np.argsort(offset[order], kind="stable")]
+        owner = owner[order]
+        ev_pix = pix[owner]
+        x_of, y_of = self._pixel_xy()
+        t = t_prev + offset[order].astype(np.int64)
+        return EventChunk(x_of[ev_pix], y_of[ev_pix], t, polarity[owner]), kept
 
     # -- shot noise -----------------------------------------------------------------------------
     def _shot_noise(self, intensity: np.ndarray, dt_s: float, t_us: int) -> EventChunk:

@@ -270,7 +270,10 @@ class BrisbaneSource:
 
     def event_time_range(self) -> tuple[int, int]:
         """First and last event time (µs), from parquet statistics or the bag's index, without a decode."""
-        if self._bag is not None:
+        if self._stream is not None:
+            span = self._stream.record_time_range()  # the event topic's record times, from the bag index
+            if span is not None:
+                return span
             return int(self._bag.start_time) // 1000, int(self._bag.end_time) // 1000
         return _parquet_t_range(self._parquet, self.events_path)
 

@@ -22,8 +22,11 @@ operations. Memory is bounded by one row batch whatever the file size.
 
 from __future__ import annotations
 
+import os
 import statistics
-from collections.abc import Iterator
+import struct
+from collections import OrderedDict
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -106,19 +109,18 @@ def parse_host_time(row0: np.ndarray) -> int | None:
 
 
 def decode_polarity(
-    bodies: list[np.ndarray], number: np.ndarray, capacity: np.ndarray, base_us: np.ndarray,
+    buf: np.ndarray, number: np.ndarray, capacity: np.ndarray, base_us: np.ndarray,
     sensor_size: tuple[int, int] = SENSOR_SIZE,
 ) -> tuple[EventChunk, int, int]:
     """Decode the polarity packets of one batch at once → (events, invalid-marked, outside the sensor).
 
-    ``bodies`` are the packets' bodies (``capacity × 8`` bytes each: uint32 data, int32 timestamp),
+    ``buf`` holds the packets' bodies back to back (``capacity × 8`` bytes each: uint32 data, int32 timestamp),
     ``base_us`` per packet the value added to the 31-bit device timestamp, ``(overflow << 31) + host
     offset``. Only the first ``number`` events of each packet are real (libcaer may allocate more).
     The 32-bit data word is read as two 16-bit halves so that x and y come out as uint16 without a
     32-bit intermediate: x = bits 17–31 = high half >> 1; y = bits 2–16 = (low half >> 2) plus bit 0
     of the high half as y's bit 14 — which only a y ≥ 16384 (outside every sensor) sets.
     """
-    buf = bodies[0] if len(bodies) == 1 else np.concatenate(bodies)
     half = buf.view("<u2").reshape(-1, 4)  # data low, data high, ts low, ts high
     stamp = buf.view("<i4").reshape(-1, 2)[:, 1]
     flags = buf.reshape(-1, 8)[:, 0]  # bit 0 valid, bit 1 polarity
@@ -155,6 +157,254 @@ def decode_polarity(
     return EventChunk(x, y, t, p), n_invalid, n_outside
 
 
+# -- reading dvs/data rows ------------------------------------------------------------------------------
+#: An HDF5 variable-length element as stored in a chunk: sequence length, then the global heap ID
+#: (address of the heap collection, index of the object in it) — HDF5 file format spec III.E.
+VLEN_ELEMENT_DTYPE = np.dtype([("length", "<u4"), ("collection", "<u8"), ("index", "<u4")])
+GCOL_HEADER = 16  # "GCOL", version, 3 reserved bytes, collection size (8)
+GCOL_OBJECT_HEADER = 16  # object index (2), reference count (2), reserved (4), object size (8)
+COLLECTION_CACHE_BYTES = 8 << 20
+
+
+_OBJECT_HEADER = struct.Struct("<HHIQ")
+_EMPTY = np.empty(0, np.uint8)
+_EMPTY.flags.writeable = False
+
+
+@dataclass(frozen=True)
+class _Collection:
+    """A parsed global heap collection: its bytes and where each object is (index → offset, size)."""
+
+    raw: bytes
+    objects: dict[int, tuple[int, int]]
+
+
+class _HeapMismatch(Exception):
+    """The file is not laid out as the direct reader expects; the caller falls back to h5py."""
+
+
+class H5pyRows:
+    """``dvs/data`` cells through h5py (always correct; one allocation and copy per cell).
+
+    A cell HDF5 cannot read (a damaged heap collection) is returned empty and remembered (both passes
+    meet it; it is counted once); the caller then counts its packet as damaged and goes on.
+    """
+
+    def __init__(self, path: Path, ds: h5py.Dataset) -> None:
+        self.path = path
+        self.ds = ds
+        self._unreadable: set[tuple[int, int]] = set()
+
+    @property
+    def unreadable(self) -> int:
+        return len(self._unreadable)
+
+    def close(self) -> None:
+        """Nothing to release: the dataset belongs to the open file."""
+
+    def _one(self, row: int, col: int) -> np.ndarray:
+        try:
+            return self.ds[row, col]
+        except OSError:
+            self._unreadable.add((row, col))
+            return _EMPTY
+
+    def cells(self, lo: int, hi: int, col: int) -> list[np.ndarray]:
+        try:
+            return list(self.ds[lo:hi, col])
+        except OSError:  # one bad cell fails the whole selection: read row by row to isolate it
+            return [self._one(row, col) for row in range(lo, hi)]
+
+    def pick(self, rows: np.ndarray, col: int) -> list[np.ndarray]:
+        if len(rows) == 0:
+            return []
+        try:
+            return list(self.ds[np.asarray(rows, np.int64), col])
+        except OSError:
+            return [self._one(int(row), col) for row in rows]
+
+    def fixed(self, rows: np.ndarray, col: int, size: int) -> tuple[np.ndarray, np.ndarray]:
+        """(which rows have a cell of exactly ``size`` bytes, those cells back to back)."""
+        cells = self.pick(rows, col)
+        good = np.fromiter((len(c) == size for c in cells), dtype=bool, count=len(cells))
+        return good, np.frombuffer(b"".join(c for c, g in zip(cells, good, strict=True) if g), np.uint8)
+
+    def joined(self, rows: np.ndarray, col: int) -> tuple[np.ndarray, np.ndarray]:
+        """The cells of ``rows`` concatenated into one buffer, and each cell's length."""
+        cells = self.pick(rows, col)
+        lengths = np.fromiter((len(c) for c in cells), dtype=np.int64, count=len(cells))
+        return (np.concatenate(cells) if cells else _EMPTY), lengths
+
+
+class DirectRows(H5pyRows):
+    """``dvs/data`` cells read straight from the file's global heap, bypassing h5py's per-cell conversion.
+
+    DDD files are uncompressed and chunked (128 rows), so a chunk's bytes are its cells' heap IDs and
+    each packet body is one object in a heap collection of its own: one ``pread`` per body, no per-cell
+    allocation in HDF5 and h5py. Anything unexpected (a missing ``GCOL`` signature, an object that is not
+    where its ID says) raises :class:`_HeapMismatch` and the caller reads that batch through h5py.
+    """
+
+    def __init__(self, path: Path, ds: h5py.Dataset, base: int) -> None:
+        super().__init__(path, ds)
+        self.base = base
+        self.chunk_rows = int(ds.chunks[0])
+        self._fd = os.open(path, os.O_RDONLY)
+        self._chunk_lo = -1
+        self._chunk: np.ndarray | None = None
+        # Small collections hold the ASCII times and headers of many rows: keep the last few parsed.
+        self._collections: OrderedDict[int, _Collection] = OrderedDict()
+        self._cached_bytes = 0
+        self.fallbacks = 0  # batches read through h5py because the heap was not as expected
+
+    @classmethod
+    def open(cls, path: Path, h5: h5py.File, ds: h5py.Dataset) -> H5pyRows:
+        """The direct reader when the layout allows it (chunked, no filters, 8-byte addresses), else h5py."""
+        try:
+            simple = (ds.chunks is not None and ds.chunks[1] == 3 and ds.id.get_create_plist().get_nfilters() == 0
+                      and h5.id.get_create_plist().get_sizes() == (8, 8))
+            base = int(h5.id.get_create_plist().get_userblock())
+        except (AttributeError, RuntimeError, ValueError):  # pragma: no cover - very old h5py/HDF5
+            simple, base = False, 0
+        return cls(path, ds, base) if simple else H5pyRows(path, ds)
+
+    def close(self) -> None:
+        os.close(self._fd)
+
+    def _elements(self, row: int) -> np.ndarray | None:
+        lo = row - row % self.chunk_rows
+        if lo != self._chunk_lo:
+            info = self.ds.id.get_chunk_info_by_coord((lo, 0))
+            if info.byte_offset is None:
+                self._chunk = None
+            else:
+                raw = os.pread(self._fd, info.size, info.byte_offset)
+                if len(raw) != self.chunk_rows * 3 * VLEN_ELEMENT_DTYPE.itemsize:
+                    raise _HeapMismatch
+                self._chunk = np.frombuffer(raw, VLEN_ELEMENT_DTYPE).reshape(self.chunk_rows, 3)
+            self._chunk_lo = lo
+        return self._chunk
+
+    def _collection(self, address: int) -> _Collection:
+        found = self._collections.get(address)
+        if found is not None:
+            self._collections.move_to_end(address)
+            return found
+        head = os.pread(self._fd, GCOL_HEADER, self.base + address)
+        if len(head) != GCOL_HEADER or head[:4] != b"GCOL":
+            raise _HeapMismatch
+        size = int.from_bytes(head[8:16], "little")
+        raw = os.pread(self._fd, size, self.base + address)
+        if len(raw) != size:
+            raise _HeapMismatch
+        objects: dict[int, tuple[int, int]] = {}
+        off = GCOL_HEADER
+        unpack = _OBJECT_HEADER.unpack_from
+        while off + GCOL_OBJECT_HEADER <= size:
+            index, _refs, _reserved, length = unpack(raw, off)
+            if index == 0:  # free space: the end of the objects
+                break
+            objects[index] = (off + GCOL_OBJECT_HEADER, length)
+            off += GCOL_OBJECT_HEADER + ((length + 7) & ~7)
+        # Least recently used first out, bounded in bytes (collections are 4 KiB to a frame's 180 KB).
+        found = _Collection(raw, objects)
+        self._collections[address] = found
+        self._cached_bytes += size
+        while self._cached_bytes > COLLECTION_CACHE_BYTES and len(self._collections) > 1:
+            _addr, old = self._collections.popitem(last=False)
+            self._cached_bytes -= len(old.raw)
+        return found
+
+    def _cell(self, length: int, address: int, index: int) -> tuple[bytes, int]:
+        """The bytes holding one cell and the cell's offset in them."""
+        if address not in self._collections:
+            # A large packet body is the only object of its collection: one read gets header and data.
+            raw = os.pread(self._fd, GCOL_HEADER + GCOL_OBJECT_HEADER + length, self.base + address)
+            if len(raw) == GCOL_HEADER + GCOL_OBJECT_HEADER + length and raw[:4] == b"GCOL":
+                obj_index, _refs, _reserved, obj_size = _OBJECT_HEADER.unpack_from(raw, GCOL_HEADER)
+                if obj_index == index and obj_size == length:
+                    return raw, GCOL_HEADER + GCOL_OBJECT_HEADER
+        found = self._collection(address)
+        where = found.objects.get(index)
+        if where is None or where[1] != length:
+            raise _HeapMismatch
+        return found.raw, where[0]
+
+    def _heap_ids(self, rows: list[int], col: int) -> Iterator[tuple[int, int, int]]:
+        """(length, collection address, object index) of each cell, chunk by chunk, as plain ints."""
+        i = 0
+        while i < len(rows):
+            lo = rows[i] - rows[i] % self.chunk_rows
+            j = i
+            while j < len(rows) and rows[j] - lo < self.chunk_rows:
+                j += 1
+            elements = self._elements(rows[i])
+            if elements is None:
+                yield from ((0, 0, 0) for _ in range(j - i))
+            else:
+                sel = elements[np.asarray(rows[i:j]) - lo, col]
+                yield from zip(sel["length"].tolist(), sel["collection"].tolist(), sel["index"].tolist(),
+                               strict=True)
+            i = j
+
+    def _direct(self, rows: Iterable[int], col: int) -> list[np.ndarray]:
+        out: list[np.ndarray] = []
+        for length, address, index in self._heap_ids(list(rows), col):
+            if length == 0:
+                out.append(_EMPTY)
+                continue
+            raw, off = self._cell(length, address, index)
+            out.append(np.frombuffer(raw, np.uint8, count=length, offset=off))
+        return out
+
+    def fixed(self, rows: np.ndarray, col: int, size: int) -> tuple[np.ndarray, np.ndarray]:
+        try:
+            good, pieces = [], []
+            for length, address, index in self._heap_ids([int(r) for r in rows], col):
+                ok = length == size
+                good.append(ok)
+                if ok:
+                    raw, off = self._cell(length, address, index)
+                    pieces.append(memoryview(raw)[off : off + length])
+            return np.array(good, bool), np.frombuffer(b"".join(pieces), np.uint8)
+        except (_HeapMismatch, OSError):
+            self._chunk_lo = -1
+            self.fallbacks += 1
+            return super().fixed(rows, col, size)
+
+    def joined(self, rows: np.ndarray, col: int) -> tuple[np.ndarray, np.ndarray]:
+        try:
+            pieces: list[memoryview] = []
+            lengths = []
+            for length, address, index in self._heap_ids([int(r) for r in rows], col):
+                lengths.append(length)
+                if length:
+                    raw, off = self._cell(length, address, index)
+                    pieces.append(memoryview(raw)[off : off + length])
+            # One copy from the read buffers into the batch buffer, and no numpy object per cell.
+            return np.frombuffer(b"".join(pieces), np.uint8), np.array(lengths, np.int64)
+        except (_HeapMismatch, OSError):
+            self._chunk_lo = -1
+            self.fallbacks += 1
+            return super().joined(rows, col)
+
+    def cells(self, lo: int, hi: int, col: int) -> list[np.ndarray]:
+        try:
+            return self._direct(range(lo, hi), col)
+        except (_HeapMismatch, OSError):
+            self._chunk_lo = -1
+            self.fallbacks += 1
+            return super().cells(lo, hi, col)
+
+    def pick(self, rows: np.ndarray, col: int) -> list[np.ndarray]:
+        try:
+            return self._direct((int(r) for r in rows), col)
+        except (_HeapMismatch, OSError):
+            self._chunk_lo = -1
+            self.fallbacks += 1
+            return super().pick(rows, col)
+
+
 class Ddd17Source:
     """A DDD17/DDD20 ``rec<time>.hdf5`` recording (one drive)."""
 
@@ -169,7 +419,9 @@ class Ddd17Source:
         row_batch: int = ROW_BATCH,
         clock_samples: int = CLOCK_SAMPLES,
         gps_pair_us: int = GPS_PAIR_US,
+        direct: bool = True,
     ) -> None:
+        """``direct=False`` reads every cell through h5py instead of straight from the heap (for checks)."""
         self.path = Path(path)
         self.progress = progress
         self.row_batch = row_batch
@@ -181,6 +433,8 @@ class Ddd17Source:
         except Exception:
             self._h5.close()
             raise
+        data = self._h5["dvs/data"]
+        self._rows = DirectRows.open(self.path, self._h5, data) if direct else H5pyRows(self.path, data)
         self._counts: dict[str, int] = {}
         self._epochs: list[ClockEpoch] | None = None
         self._frame_rows: np.ndarray = np.empty(0, np.int64)
@@ -240,7 +494,8 @@ class Ddd17Source:
                 back += 1
             self._count("dvs_host_time_backwards", back)
             last_host = int(host[live[-1]])
-            rows, headers = self._headers(data, lo, live, data[lo:hi, 1])
+            rows, headers = self._headers(live + lo)
+            self._count("packets_bad_header", len(live) - len(rows))
             types = headers["type"]
             self._count("packets_imu", int(np.isin(types, (IMU6, IMU9)).sum()))
             self._count("packets_unknown_type", int(((types < SPECIAL) | (types > IMU9)).sum()))
@@ -248,7 +503,7 @@ class Ddd17Source:
             specials = rows[types == SPECIAL]
             if len(specials):
                 for row, hdr in zip(specials, headers[types == SPECIAL], strict=True):
-                    body = data[int(row), 2]
+                    (body,) = self._rows.pick(np.array([row]), 2)
                     kinds = self._special_kinds(body, hdr)
                     self._count("timestamp_wraps", int((kinds == SPECIAL_TIMESTAMP_WRAP).sum()))
                     if (kinds == SPECIAL_TIMESTAMP_RESET).any():
@@ -260,9 +515,8 @@ class Ddd17Source:
             pick = [int(i) for k, i in enumerate(pol) if (phase + k) % stride == 0]
             phase += len(pol)
             if pick:
-                # One selection read per batch: far cheaper than one h5py call per sampled row.
                 sel = rows[pick]
-                for i, row0, body in zip(pick, data[sel, 0], data[sel, 2], strict=True):
+                for i, row0, body in zip(pick, self._rows.pick(sel, 0), self._rows.pick(sel, 2), strict=True):
                     offset = self._packet_offset(row0, body, headers[i], int(host[rows[i] - lo]))
                     if offset is not None:
                         samples[int(np.searchsorted(reset_rows, rows[i], side="right"))].append(offset)
@@ -285,18 +539,10 @@ class Ddd17Source:
             )
         return epochs
 
-    def _headers(
-        self, data: h5py.Dataset, lo: int, live: np.ndarray, header_col: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Absolute row indices and parsed headers of the live rows with a 28-byte header."""
-        lens = np.fromiter((len(h) for h in header_col[live]), dtype=np.int64, count=len(live))
-        good = lens == HEADER_BYTES
-        self._count("packets_bad_header", int((~good).sum()))
-        rows = live[good] + lo
-        if not good.any():
-            return rows, np.empty(0, HEADER_DTYPE)
-        headers = np.frombuffer(b"".join(header_col[live[good]]), dtype=HEADER_DTYPE)
-        return rows, headers
+    def _headers(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The rows (absolute indices) with a 28-byte header and their parsed headers."""
+        good, raw = self._rows.fixed(rows, 1, HEADER_BYTES)
+        return rows[good], raw.view(HEADER_DTYPE)
 
     def _special_kinds(self, body: np.ndarray, hdr: np.void) -> np.ndarray:
         n = int(hdr["number"])
@@ -347,8 +593,8 @@ class Ddd17Source:
 
     def _event_batches(self, chunk: int) -> Iterator[EventChunk]:
         self.epochs  # noqa: B018 - the scan must run first: it finds the epochs and the clock offsets
-        data, ts_ds = self._h5["dvs/data"], self._h5["dvs/timestamp"]
-        n_rows = data.shape[0]
+        ts_ds = self._h5["dvs/timestamp"]
+        n_rows = ts_ds.shape[0]
         bar = tqdm(total=n_rows, desc=f"decode {self.path.name}", unit="row", disable=not self.progress,
                    leave=False)
         for lo in range(0, n_rows, self.row_batch):
@@ -357,20 +603,17 @@ class Ddd17Source:
             if len(live) == 0:
                 bar.update(hi - lo)
                 continue
-            # Only the header and body columns: reading row[0] too costs a third more per row.
-            header_col = data[lo:hi, 1]
-            lens = np.fromiter((len(h) for h in header_col[live]), dtype=np.int64, count=len(live))
-            live = live[lens == HEADER_BYTES]
-            if len(live) == 0:
+            # Headers first, then only the bodies of polarity packets (frames are read by frames()).
+            rows, headers = self._headers(live + lo)
+            if len(rows) == 0:
                 bar.update(hi - lo)
                 continue
-            headers = np.frombuffer(b"".join(header_col[live]), dtype=HEADER_DTYPE)
+            live = rows - lo
             is_pol = headers["type"] == POLARITY
             live, headers = live[is_pol], headers[is_pol]
             ok = ((headers["size"] == 8) & (headers["ts_offset"] == 4) & (headers["number"] >= 0)
                   & (headers["number"] <= headers["capacity"]))
-            bodies = data[lo:hi, 2][live]
-            body_len = np.fromiter((len(b) for b in bodies), dtype=np.int64, count=len(live))
+            buf, body_len = self._rows.joined(live + lo, 2)
             expected = headers["capacity"].astype(np.int64) * 8
             truncated = ok & (body_len < expected)
             mismatch = ~ok | (body_len > expected)
@@ -380,11 +623,13 @@ class Ddd17Source:
             if not keep.any():
                 bar.update(hi - lo)
                 continue
+            if not keep.all():  # rare: cut the damaged packets out of the batch buffer
+                ends = np.cumsum(body_len)
+                buf = np.concatenate([buf[e - n : e] for e, n, k in zip(ends, body_len, keep, strict=True) if k])
             headers = headers[keep]
             base = (headers["ts_overflow"].astype(np.int64) << TS_OVERFLOW_SHIFT) + self._epoch_offsets(
                 live[keep] + lo)
-            out, n_invalid, n_outside = decode_polarity(list(bodies[keep]), headers["number"],
-                                                        headers["capacity"], base)
+            out, n_invalid, n_outside = decode_polarity(buf, headers["number"], headers["capacity"], base)
             self._count("events_invalid", n_invalid)
             self._count("events_out_of_bounds", n_outside)
             self._n_polarity_events += len(out)
@@ -398,13 +643,13 @@ class Ddd17Source:
     def frames(self) -> Iterator[Frame]:
         """APS frames from the frame packets found by the scan (grey 346×260; 16-bit pixels → 8 bit)."""
         self.epochs  # noqa: B018 - the scan lists the frame rows
-        data = self._h5["dvs/data"]
         width, height = SENSOR_SIZE
         esize = FRAME_HEADER_BYTES + 2 * width * height
         for row in self._frame_rows:
             row = int(row)
-            hdr = np.frombuffer(bytes(data[row, 1]), dtype=HEADER_DTYPE)[0]
-            body = data[row, 2]
+            (header,) = self._rows.pick(np.array([row]), 1)
+            hdr = np.frombuffer(bytes(header), dtype=HEADER_DTYPE)[0]
+            (body,) = self._rows.pick(np.array([row]), 2)
             n, cap, size = int(hdr["number"]), int(hdr["capacity"]), int(hdr["size"])
             if size != esize or not 0 <= n <= cap:
                 self._count("frames_skipped_layout")
@@ -488,7 +733,10 @@ class Ddd17Source:
 
     # -- provenance -----------------------------------------------------------------------------------------
     def counts(self) -> dict[str, int]:
-        return dict(self._counts)
+        out = dict(self._counts)
+        if self._rows.unreadable:
+            out["dvs_cells_unreadable"] = self._rows.unreadable
+        return out
 
     def clock_attrs(self) -> dict[str, Any]:
         """The clock alignment, for the recording's attributes."""
@@ -506,12 +754,14 @@ class Ddd17Source:
             "dvs_rows": int(self._h5["dvs/data"].shape[0]),
             "dvs_rows_valid": self._n_rows_valid,
             "frame_packets": len(self._frame_rows),
+            "reader": "direct heap" if isinstance(self._rows, DirectRows) else "h5py",
             "channels": sorted(k for k in self._h5 if k != "dvs"),
             "clock": "host = device + offset (median of host receive time − device time of the packet's last event)",
             **self.clock_attrs(),
         }
 
     def close(self) -> None:
+        self._rows.close()
         self._h5.close()
 
 

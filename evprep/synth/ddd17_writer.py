@@ -258,21 +258,27 @@ def write_ddd17(
             writer.add_packet(host, packet)
             row_kinds.append((kind, payload))
 
-        last_epoch, last_overflow = 0, int(device[0]) >> TS_OVERFLOW_SHIFT
-        for k, (lo, hi) in enumerate(packets):
-            e = int(epoch_of[lo])
-            d = device[lo:hi]
-            host_last = int(events.t[hi - 1])
-            while fi < len(frames) and frames[fi][0] + exposure_us // 2 <= host_last:
+        def frames_until(host: int) -> None:
+            """Frame packets of the frames whose exposure ended by ``host``, in their epoch's device time."""
+            nonlocal fi
+            while fi < len(frames) and frames[fi][0] + exposure_us // 2 <= host:
                 t_mid, img = frames[fi]
                 fe = int(np.searchsorted(starts, t_mid, side="right")) - 1
                 d_mid = t_mid - int(offsets[max(fe, 0)])
                 pkt = frame_packet(img, d_mid - exposure_us // 2, d_mid + exposure_us // 2)
                 put(t_mid + exposure_us // 2 + 1000, pkt, "frame", (t_mid, img))
                 fi += 1
-            if e != last_epoch:
+
+        last_epoch, last_overflow = 0, int(device[0]) >> TS_OVERFLOW_SHIFT
+        for k, (lo, hi) in enumerate(packets):
+            e = int(epoch_of[lo])
+            d = device[lo:hi]
+            host_last = int(events.t[hi - 1])
+            if e != last_epoch:  # the old epoch's frames go before the reset, the new epoch's after it
+                frames_until(epochs[e].host_start - 1)
                 put(epochs[e].host_start, special_packet([SPECIAL_TIMESTAMP_RESET], [0]), "special", None)
                 last_epoch, last_overflow = e, int(d[0]) >> TS_OVERFLOW_SHIFT
+            frames_until(host_last)
             overflow = int(d[0]) >> TS_OVERFLOW_SHIFT
             if overflow != last_overflow:
                 put(host_last, special_packet([SPECIAL_TIMESTAMP_WRAP], [overflow << TS_OVERFLOW_SHIFT]),
@@ -283,11 +289,7 @@ def write_ddd17(
             put(host_last + int(delays[k]), pkt, "polarity", (lo, hi))
             if imu_every and k % imu_every == imu_every - 1:
                 put(host_last + 500, imu6_packet([int(d[-1]) - 500, int(d[-1])], rng), "imu", None)
-        for t_mid, img in frames[fi:]:
-            fe = int(np.searchsorted(starts, t_mid, side="right")) - 1
-            d_mid = t_mid - int(offsets[max(fe, 0)])
-            put(t_mid + exposure_us, frame_packet(img, d_mid - exposure_us // 2, d_mid + exposure_us // 2),
-                "frame", (t_mid, img))
+        frames_until(int(frames[-1][0]) + exposure_us if frames else 0)
 
         # GPS: latitude and longitude are separate messages a few ms apart; zeros before the first fix.
         gps_t = np.asarray(gps_t, np.int64)

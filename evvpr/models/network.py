@@ -13,9 +13,9 @@ from evvpr.representations import InputTransform, build_representation
 
 
 class EventVPRNet(nn.Module):
-    def __init__(self, config: ModelConfig, sensor_size: tuple[int, int], *, est_init_steps: int = 1000):
+    def __init__(self, config: ModelConfig, sensor_size: tuple[int, int], *, init: bool = True):
         super().__init__()
-        self.representation = build_representation(config, sensor_size, init_steps=est_init_steps)
+        self.representation = build_representation(config, sensor_size, init=init)
         self.input_transform = InputTransform(config, sensor_size)
         self.backbone, dim = build_backbone(config.backbone, self.representation.out_channels, config.weights)
         self.netvlad = NetVLAD(config.clusters, dim)

@@ -12,12 +12,13 @@ from evvpr.representations.fixed import EventFrame, EventVoxelGrid, FixedEST, Fo
 from evvpr.representations.frames import Frames
 
 
-def build_representation(config: ModelConfig, sensor_size: tuple[int, int], *, init_steps: int = 1000) -> nn.Module:
-    """The representation module named by ``config.representation``; it has an ``out_channels`` attribute."""
+def build_representation(config: ModelConfig, sensor_size: tuple[int, int], *, init: bool = True) -> nn.Module:
+    """The representation module named by ``config.representation``; it has an ``out_channels`` attribute.
+    ``init=False`` skips the EST kernel initialisation (the weights are about to be loaded)."""
     name = config.representation
     if name == "est":
         return EST(sensor_size, config.channels, kernel=config.est_kernel, table_resolution=config.est_table_size,
-                   init_steps=init_steps)
+                   init=config.est_init if init else "random")
     if name == "est-fixed":
         return FixedEST(sensor_size, config.channels)
     if name == "evg":

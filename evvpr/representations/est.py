@@ -1,8 +1,8 @@
 """The learnable EST voxel grid (Gehrig et al. 2019; the paper's event representation).
 
 Each event (x, y, t, p), t ∈ [0, 1] inside its bin, adds t · k(t − c/(C−1)) to time channel c of its
-polarity plane, where k is an MLP 1 → 30 → 30 → 1 with LeakyReLU(0.1), initialised by regression onto the
-trilinear kernel [ref]. Output (B, 2C, H, W): the first C channels OFF, the last C ON [ref].
+polarity plane, where k is an MLP 1 → 30 → 30 → 1 with LeakyReLU(0.1), initialised to the trilinear kernel: exactly
+(default, :func:`set_trilinear`) or by regression as the reference does (:func:`fit_trilinear`). Output (B, 2C, H, W): the first C channels OFF, the last C ON [ref].
 
 Two formulations of the same function:
 
@@ -37,6 +37,30 @@ class KernelMLP(nn.Module):
         return self.net(s.unsqueeze(-1)).squeeze(-1)
 
 
+@torch.no_grad()
+def set_trilinear(mlp: KernelMLP, channels: int) -> None:
+    """Set the MLP to exactly the trilinear kernel, instantly.
+
+    With h = 1/(C−1) and LeakyReLU slope a: k(s) = [φ(s+h) − 2φ(s) + φ(s−h)] / ((1−a)·h), because the linear
+    parts a·(s+h) − 2a·s + a·(s−h) cancel and what is left is (1−a)·(ReLU(s+h) − 2 ReLU(s) + ReLU(s−h)).
+    Three first-layer units compute φ(s ± h), φ(s); one second-layer unit takes the combination plus 1 (so
+    it is ≥ 1, inside the identity part of its LeakyReLU, never on the kink where its gradient would be
+    arbitrary) and the output subtracts the 1 again. Every other unit keeps its random incoming weights and
+    gets zero outgoing weights: it changes nothing now and can still learn."""
+    first, second, last = mlp.net[0], mlp.net[2], mlp.net[4]
+    slope = mlp.net[1].negative_slope
+    h = 1.0 / (channels - 1)
+    first.weight[:3, 0] = 1.0
+    first.bias[:3] = torch.tensor([h, 0.0, -h])
+    second.weight.zero_()
+    second.bias.zero_()
+    second.weight[0, :3] = torch.tensor([1.0, -2.0, 1.0]) / ((1.0 - slope) * h)
+    second.bias[0] = 1.0
+    last.weight.zero_()
+    last.weight[0, 0] = 1.0
+    last.bias.fill_(-1.0)
+
+
 def fit_trilinear(mlp: KernelMLP, channels: int, *, steps: int = 1000, points: int = 2000, seed: int = 0) -> float:
     """Regress the MLP onto the trilinear kernel over [−1, 1] (Adam, 1e-2) [ref]; returns the final MSE.
 
@@ -58,7 +82,7 @@ def fit_trilinear(mlp: KernelMLP, channels: int, *, steps: int = 1000, points: i
 
 class EST(nn.Module):
     def __init__(self, sensor_size: tuple[int, int], channels: int = 9, *, kernel: str = "table",
-                 table_resolution: int = 256, learnable: bool = True, init_steps: int = 1000):
+                 table_resolution: int = 256, learnable: bool = True, init: str = "exact", init_steps: int = 1000):
         super().__init__()
         if kernel not in ("table", "direct"):
             raise ValueError(f"kernel must be 'table' or 'direct', got {kernel!r}")
@@ -68,8 +92,12 @@ class EST(nn.Module):
         self.resolution = table_resolution
         self.out_channels = 2 * channels
         self.mlp = KernelMLP()
-        if init_steps:
+        if init == "exact":
+            set_trilinear(self.mlp, channels)
+        elif init == "regression":
             fit_trilinear(self.mlp, channels, steps=init_steps)
+        elif init != "random":
+            raise ValueError(f"init must be 'exact', 'regression' or 'random', got {init!r}")
         self.mlp.requires_grad_(learnable)
         steps = 2 * (channels - 1) * table_resolution
         self.register_buffer("table_s", torch.linspace(-1.0, 1.0, steps + 1), persistent=False)

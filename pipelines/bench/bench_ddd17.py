@@ -72,19 +72,20 @@ def write_bench_file(path: Path, n_events: int, packet_events: int = 8192, seed:
     return kept
 
 
-def decode_ours(path: Path) -> tuple[int, float]:
-    started = time.perf_counter()
+def decode_ours(path: Path) -> tuple[int, float, float]:
+    """(events, wall s, CPU s) of ``Ddd17Source.events()`` over the whole file."""
+    started, cpu = time.perf_counter(), time.process_time()
     src = Ddd17Source(path)
     n = 0
     for chunk in src.events():
         n += len(chunk)
     src.close()
-    return n, time.perf_counter() - started
+    return n, time.perf_counter() - started, time.process_time() - cpu
 
 
-def decode_per_packet(path: Path, offset: int) -> tuple[int, float]:
+def decode_per_packet(path: Path, offset: int) -> tuple[int, float, float]:
     """The straightforward reader: one row at a time, one numpy decode per packet, host times per packet."""
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), time.process_time()
     n = 0
     with h5py.File(path, "r") as h5:
         data, stamps = h5["dvs/data"], h5["dvs/timestamp"]
@@ -105,11 +106,11 @@ def decode_per_packet(path: Path, offset: int) -> tuple[int, float]:
                 ((word >> 1) & 1)[valid],
             )
             n += len(chunk)
-    return n, time.perf_counter() - started
+    return n, time.perf_counter() - started, time.process_time() - cpu
 
 
 def child(path: Path) -> None:
-    n, seconds = decode_ours(path)
+    n, seconds, _cpu = decode_ours(path)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(json.dumps({"events": n, "seconds": seconds, "peak_rss_mb": peak_mb}))
 
@@ -132,14 +133,16 @@ def main() -> None:
         print(f"wrote {path.name}: {rows} packet rows of {packet_events} events, {path.stat().st_size / 1e6:.0f} MB "
               f"in {time.perf_counter() - t:.1f} s")
         decode_ours(path)  # warm the page cache so both readers see the same storage state
-        n_ours, s_ours = min((decode_ours(path) for _ in range(3)), key=lambda r: r[1])
+        # Best of 5 by CPU time: the development machine is shared, and CPU seconds of this process are
+        # what "one core" means; the wall time of the same run is printed beside it.
+        n_ours, w_ours, c_ours = min((decode_ours(path) for _ in range(5)), key=lambda r: r[2])
         offset = Ddd17Source(path).epochs[0].offset_us
-        n_base, s_base = min((decode_per_packet(path, offset) for _ in range(3)), key=lambda r: r[1])
+        n_base, w_base, c_base = min((decode_per_packet(path, offset) for _ in range(5)), key=lambda r: r[2])
         assert n_ours == n_base, (n_ours, n_base)
-        r_ours, r_base = n_ours / s_ours / 1e6, n_base / s_base / 1e6
-        print(f"  decode {n_ours:,} events ({packet_events}-event packets, best of 3): evprep batched "
-              f"{r_ours:.1f} M events/s ({s_ours:.2f} s), per-packet baseline {r_base:.1f} M events/s "
-              f"({s_base:.2f} s) → {r_ours / r_base:.1f}×")
+        r_ours, r_base = n_ours / c_ours / 1e6, n_base / c_base / 1e6
+        print(f"  decode {n_ours:,} events ({packet_events}-event packets, best of 5, per CPU second): evprep "
+              f"batched {r_ours:.1f} M events/s ({c_ours:.2f} s CPU, {w_ours:.2f} s wall), per-packet baseline "
+              f"{r_base:.1f} M events/s ({c_base:.2f} s CPU, {w_base:.2f} s wall) → {r_ours / r_base:.1f}×")
 
     t = time.perf_counter()
     rows = write_bench_file(large, args.events * 10, seed=1)

@@ -7,7 +7,8 @@
 2. RobotCar conversion throughput: 1280×960 Bayer PNGs → demosaic → resize → emulator → recording file,
    in images/s, against decoding alone (PNG read + demosaic + resize) in the same run.
 
-Run: ``.venv/bin/python pipelines/bench/bench_emulator.py`` (about a minute; ``--quick`` for a smoke run).
+Run: ``.venv/bin/python pipelines/bench/bench_emulator.py`` (about two minutes on a shared 2-core machine;
+``--quick`` for a smoke run).
 """
 
 from __future__ import annotations
@@ -38,10 +39,12 @@ WIDTH, HEIGHT = 346, 260
 
 def drive_frames(n: int, fps: float, speed_px: float) -> list[tuple[int, np.ndarray]]:
     """A street facade moving sideways at ``speed_px`` per frame (grey, 346×260), frame times at ``fps``."""
+    # Rendered once at twice the sensor size and cropped: the motion is quantised to 0.5 px steps.
+    wide = street_scene(WIDTH * 2 + int(2 * n * speed_px) + 2, HEIGHT * 2, 0.0, seed=1)[..., ::-1]
     frames = []
     for k in range(n):
-        rgb = street_scene(WIDTH * 2, HEIGHT * 2, 2 * k * speed_px, seed=1)
-        frames.append((round(k * 1e6 / fps), prepare_frame(rgb[..., ::-1], WIDTH, HEIGHT)))
+        x0 = round(2 * k * speed_px)
+        frames.append((round(k * 1e6 / fps), prepare_frame(wide[:, x0: x0 + WIDTH * 2], WIDTH, HEIGHT)))
     return frames
 
 
@@ -119,9 +122,9 @@ def bench_robotcar(n_images: int) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=300, help="Frames per emulator scenario.")
-    parser.add_argument("--images", type=int, default=40, help="RobotCar images.")
-    parser.add_argument("--repeats", type=int, default=3, help="Best of this many runs per emulator measurement.")
+    parser.add_argument("--frames", type=int, default=200, help="Frames per emulator scenario.")
+    parser.add_argument("--images", type=int, default=24, help="RobotCar images.")
+    parser.add_argument("--repeats", type=int, default=2, help="Best of this many runs per emulator measurement.")
     parser.add_argument("--quick", action="store_true", help="A smoke run (30 frames, 6 images, 1 repeat).")
     args = parser.parse_args()
     if args.quick:

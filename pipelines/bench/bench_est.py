@@ -59,8 +59,9 @@ def main() -> None:
     device = torch.device(args.device)
     batch = EventBatch(make_events(args.events, args.batch, width, height).to(device), args.batch)
     torch.manual_seed(0)
-    direct = EST((width, height), args.channels, kernel="direct").to(device)
-    table = EST((width, height), args.channels, kernel="table", init_steps=0).to(device)
+    # a random (not trilinear) MLP: its kinks fall anywhere, the general case for the table's accuracy
+    direct = EST((width, height), args.channels, kernel="direct", init="random").to(device)
+    table = EST((width, height), args.channels, kernel="table", init="random").to(device)
     table.load_state_dict(direct.state_dict())  # the same MLP in both
     t_direct, g_direct = time_forward_backward(direct, batch, args.repeats)
     t_table, g_table = time_forward_backward(table, batch, args.repeats)

@@ -62,7 +62,7 @@ def bench_split(sizes: list[int], brute_max: int) -> None:
         brute = ""
         ratio = ""
         if n <= brute_max:
-            unique, cell_test = choose_test_cells(cell_keys(xy[:, 0], xy[:, 1], 100.0), 0.2, 0)
+            _, cell_test = choose_test_cells(cell_keys(xy[:, 0], xy[:, 1], 100.0), 0.2, 0)
             _, inverse = np.unique(cell_keys(xy[:, 0], xy[:, 1], 100.0), axis=0, return_inverse=True)
             is_test = cell_test[inverse.ravel()]
             t1 = time.perf_counter()
@@ -142,7 +142,7 @@ def main() -> None:
         bench_split([10_000, 30_000], brute_max=10_000)
         bench_reader(200, 20_000, 1_000)
     else:
-        bench_split([10_000, 100_000, 1_000_000], brute_max=100_000)
+        bench_split([10_000, 30_000, 100_000, 300_000, 1_000_000], brute_max=30_000)
         bench_reader(1_000, 20_000, 5_000)
 
 

@@ -151,7 +151,9 @@ def test_unknown_config_key_is_named(recordings: list[Path], tmp_path: Path) -> 
         (["--stride", "count:10"], "stride 'count:10': a count stride needs a count window, the window is "
                                    "'time:50ms'"),
         (["--queries", "random:1.5"], "queries 'random:1.5': expected random:<fraction> with 0 < fraction < 1"),
-        (["--test-fraction", "0"], "test_fraction must be between 0 and 1 (exclusive), got 0.0"),
+        (["--test-fraction", "0"], "test_fraction must be more than 0 and at most 1 (1 = test only), got 0.0"),
+        (["--test-fraction", "1.5"], "test_fraction must be more than 0 and at most 1 (1 = test only), got 1.5"),
+        (["--shard-codec", "zip"], "shard_codec 'zip': choose one of none, lzf, gzip-1, gzip-4, blosc-lz4, blosc-zstd"),
         (["--max-gps-gap", "soon"], "--max-gps-gap 'soon': expected a duration such as 50ms, 0.5s or 20000us"),
     ],
 )
@@ -180,7 +182,7 @@ def test_recordings_in_different_frames_are_refused(recordings: list[Path], tmp_
     local = write_straight_drive(tmp_path / "local.h5", length_m=50.0, crs="local")
     code, output = run("split", str(recordings[0]), str(local), "-o", str(tmp_path / "o"))
     assert code == 1
-    assert output == ("Error: local: its CRS local differs from EPSG:32618 of the other recordings and cannot be "
+    assert output == (f"Error: {local}: its CRS local differs from EPSG:32618 of the other recordings and cannot be "
                       "projected into it (a local frame has no geographic coordinates)\n")
 
 
@@ -248,6 +250,13 @@ def test_verify_passes_then_catches_a_changed_byte(split_dir: Path, tmp_path: Pa
     assert len(lines) == 2
     assert lines[0].startswith("MISMATCH train/shard-00000.h5: sha256 ")
     assert lines[1] == f"Error: {copy}: 1 of 2 shards do not match the manifest"
+    shutil.copy(split_dir / "train/shard-00000.h5", shard)
+    (copy / "train/shard-00007.h5").write_bytes(b"stray")
+    assert run("verify", str(copy)) == (1, "EXTRA train/shard-00007.h5: not listed in the manifest\n"
+                                           f"Error: {copy}: 1 file(s) in the shard folders are not listed in the "
+                                           "manifest\n")
+    (copy / "train/shard-00007.h5").unlink()
+    shard.write_bytes(bytes(data))
     (copy / "test/shard-00000.h5").unlink()
     code, output = run("verify", str(copy))
     assert code == 1 and "MISMATCH test/shard-00000.h5: missing" in output
@@ -266,3 +275,52 @@ def test_every_command_has_help() -> None:
         code, output = run(name, "--help")
         assert (code == 0 and output.startswith(f"Usage: main {name}")) or output.startswith(f"Usage: evprep {name}")
         assert main.commands[name].help
+
+
+@pytest.mark.parametrize("name", ["mvsec", "ddd17", "robotcar"])
+def test_pipeline_configs_load(name: str) -> None:
+    from evprep.split_config import build_config
+
+    cfg = build_config(Path(__file__).parents[2] / "pipelines" / f"{name}.toml")
+    assert (cfg.lambda_m, cfg.delta_m, cfg.hard_negatives) == (10.0, 25.0, 10)
+    assert cfg.phi_m == (60.0 if name == "ddd17" else 20.0)
+    assert cfg.test_fraction == (1.0 if name == "ddd17" else 0.2)
+
+
+def test_a_config_file_shared_with_the_trainer(tmp_path: Path) -> None:
+    from evprep.split_config import build_config
+
+    shared = tmp_path / "shared.toml"
+    shared.write_text('cell_m = 50.0\n\n[model]\nbackbone = "resnet34"\n')
+    assert build_config(shared).cell_m == 50.0
+    only_tables = tmp_path / "model.toml"
+    only_tables.write_text('[model]\nbackbone = "resnet34"\n')
+    code, output = run("split", "x.h5", "-o", str(tmp_path / "o"), "--config", str(only_tables))
+    assert (code, output) == (1, f"Error: {only_tables}: has no [split] table and no split keys at the top level\n")
+
+
+def test_info_on_a_shard_directory(split_dir: Path) -> None:
+    code, output = run("info", str(split_dir))
+    assert code == 0, output
+    lines = output.splitlines()
+    assert lines[0] == f"{split_dir} (shard directory)"
+    assert lines[1] == "  recordings  2: a, b"
+    assert lines[5] == "  train       18 database + 25 queries in 1 shards"
+    assert lines[6] == "  test        9 database + 10 queries in 1 shards"
+    assert lines[8] == "  guarantee   no test bin within 25 m of a training bin: holds (minimum distance 30.0 m)"
+    code, output = run("info", str(split_dir), "--json")
+    assert code == 0 and json.loads(output)["counts"]["q_train_without_positive"] == 9
+
+
+def test_compressed_shards_hold_the_same_bins(recordings: list[Path], split_dir: Path, tmp_path: Path) -> None:
+    from evprep.shards import ShardSet
+
+    out = tmp_path / "zipped"
+    code, output = run("split", *map(str, recordings), "-o", str(out), *HAND_FLAGS, "--shard-codec", "blosc-lz4")
+    assert code == 0, output
+    plain, zipped = ShardSet(split_dir), ShardSet(out)
+    assert plain.bins.equals(zipped.bins)
+    for i in (0, len(plain) - 1):
+        assert np.array_equal(plain.read_bin(i).t, zipped.read_bin(i).t)
+    with h5py.File(out / "train/shard-00000.h5", "r") as h5:
+        assert h5.attrs["compression"] == "blosc-lz4"

@@ -120,3 +120,13 @@ def test_source_files_are_recorded_with_sizes(tmp_path):
         w.commit()
     with Recording(tmp_path / "r.h5") as rec:
         assert json.loads(rec.attrs["source_files"]) == [{"name": "raw.bag", "size": 10}]
+
+
+def test_same_input_gives_a_byte_identical_file(tmp_path):
+    import hashlib
+    import time
+
+    a = write(tmp_path / "a.h5", events())
+    time.sleep(1.1)  # HDF5 object times have one-second resolution: a tracked time would differ
+    b = write(tmp_path / "b.h5", events())
+    assert hashlib.sha256(a.read_bytes()).hexdigest() == hashlib.sha256(b.read_bytes()).hexdigest()

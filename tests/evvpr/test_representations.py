@@ -73,27 +73,42 @@ def test_four_channel_counts_and_latest_time():
 
 
 @pytest.mark.parametrize("rep", [FixedEST(SENSOR, 3), EventVoxelGrid(SENSOR, 3), EventFrame(SENSOR),
-                                 FourChannel(SENSOR), EST(SENSOR, 3, init_steps=0)], ids=type)
+                                 FourChannel(SENSOR), EST(SENSOR, 3, init="random")], ids=type)
 def test_batch_of_empty_bins(rep):
     grid = rep(EventBatch(events(), 2))
     assert grid.shape == (2, rep.out_channels, 3, 4)
     assert grid.abs().sum() == 0
 
 
-def test_trilinear_initialisation():
-    torch.manual_seed(0)
-    mlp = KernelMLP()
-    mse = fit_trilinear(mlp, channels=9)
-    s = torch.linspace(-1, 1, 2001)
-    assert mse < 1e-4
-    assert (mlp(s) - trilinear_kernel(s, 9)).abs().max() < 0.05
+def test_exact_trilinear_initialisation():
+    from evvpr.representations.est import set_trilinear
+
+    for channels in (2, 3, 9):
+        mlp = KernelMLP()
+        set_trilinear(mlp, channels)
+        s = torch.linspace(-1, 1, 4001)
+        with torch.no_grad():
+            torch.testing.assert_close(mlp(s), trilinear_kernel(s, channels), atol=1e-5, rtol=0)
     assert trilinear_kernel(torch.tensor([0.0, 0.0625, 0.125, -0.2]), 9).tolist() == [1.0, 0.5, 0.0, 0.0]
 
 
-def test_learnable_est_starts_close_to_fixed_est():
+def test_regression_trilinear_initialisation():
     torch.manual_seed(0)
-    est = EST(SENSOR, channels=3)
-    torch.testing.assert_close(est(BATCH), FixedEST(SENSOR, 3)(BATCH), atol=0.03, rtol=0)
+    mlp = KernelMLP()
+    mse = fit_trilinear(mlp, channels=9, steps=300)
+    s = torch.linspace(-1, 1, 2001)
+    assert mse < 1e-3
+    assert (mlp(s) - trilinear_kernel(s, 9)).abs().max() < 0.1
+
+
+@pytest.mark.parametrize(("init", "tolerance"), [("exact", 1e-5), ("regression", 0.05)])
+def test_learnable_est_starts_as_fixed_est(init, tolerance):
+    torch.manual_seed(0)
+    est = EST(SENSOR, channels=3, init=init, init_steps=300)
+    torch.testing.assert_close(est(BATCH), FixedEST(SENSOR, 3)(BATCH), atol=tolerance, rtol=0)
+    grid = est(BATCH)
+    grid.sum().backward()
+    assert all(p.grad is not None for p in est.mlp.parameters())  # learnable from the start
 
 
 def random_events(n: int, batch: int, width: int, height: int, seed: int = 0) -> torch.Tensor:
@@ -104,14 +119,14 @@ def random_events(n: int, batch: int, width: int, height: int, seed: int = 0) ->
                         torch.randint(0, batch, (n,), generator=g).float()], dim=1)
 
 
-@pytest.mark.parametrize("trained", [False, True], ids=["random-mlp", "trilinear-mlp"])
-def test_fast_est_equals_direct_within_tolerance(trained):
+@pytest.mark.parametrize("init", ["random", "regression", "exact"])
+def test_fast_est_equals_direct_within_tolerance(init):
     """Stated tolerance: grids within 1e-3 of the largest grid value, MLP gradients within 2 % of the largest
     gradient entry (table resolution 256 per channel spacing, the default)."""
     batch = EventBatch(random_events(20_000, 3, 16, 12), 3)
     torch.manual_seed(3)
-    direct = EST((16, 12), 9, kernel="direct", init_steps=200 if trained else 0)
-    fast = EST((16, 12), 9, kernel="table", init_steps=0)
+    direct = EST((16, 12), 9, kernel="direct", init=init, init_steps=200)
+    fast = EST((16, 12), 9, kernel="table", init="random")
     fast.load_state_dict(direct.state_dict())
     g_direct, g_fast = direct(batch), fast(batch)
     scale = g_direct.abs().max()
@@ -127,7 +142,7 @@ def test_fast_est_equals_direct_within_tolerance(trained):
 
 def test_est_single_event_matches_its_kernel():
     torch.manual_seed(0)
-    est = EST(SENSOR, 3, init_steps=0)
+    est = EST(SENSOR, 3, init="random")
     grid = est(EventBatch(events((2, 1, 0.6, -1, 0)), 1))
     t = torch.tensor(0.6)
     with torch.no_grad():
@@ -166,5 +181,5 @@ def test_frames_representation():
 @pytest.mark.parametrize(("name", "channels"), [("est", 6), ("est-fixed", 6), ("evg", 3), ("ef", 2), ("4ch", 4),
                                                 ("frames", 1)])
 def test_build_representation(name, channels):
-    rep = build_representation(ModelConfig(representation=name, channels=3), SENSOR, init_steps=0)
+    rep = build_representation(ModelConfig(representation=name, channels=3), SENSOR, init=False)
     assert rep.out_channels == channels

@@ -78,18 +78,19 @@ def test_embed_writes_descriptors(trained_run, tiny_shards, tmp_path):
 
 @pytest.mark.slow
 def test_resume_gives_the_same_weights(tiny_shards, tmp_path):
-    """Uninterrupted vs stopped at step 3 (inside a cache chunk) and resumed: identical weights on CPU."""
+    """Uninterrupted vs stopped at step 2 (inside the first cache chunk) and resumed: identical weights on CPU."""
     full, split = tmp_path / "full", tmp_path / "split"
-    common = ["--config", TINY, "-q", *FAST, "--set", "train.val_fraction=0"]
+    common = ["--config", TINY, "-q", *FAST, "--set", "train.val_fraction=0", "--set", "train.batch_size=1",
+              "--set", "model.resize=24x32", "--set", "mining.cache_refresh=8"]  # one chunk of 8 queries per epoch
     assert run(["train", str(tiny_shards), "--out", str(full), *common]).exit_code == 0
-    first = run(["train", str(tiny_shards), "--out", str(split), *common, "--set", "train.max_steps=3"])
+    first = run(["train", str(tiny_shards), "--out", str(split), *common, "--set", "train.max_steps=2"])
     assert first.exit_code == 0, first.output
-    assert "3 steps" in first.output and load_checkpoint(split / "last.pt")["state"]["chunk_step"] > 0
+    assert "2 steps" in first.output and load_checkpoint(split / "last.pt")["state"]["chunk_step"] == 2
     second = run(["train", str(tiny_shards), "--out", str(split), "--resume", "-q", "--set", "train.max_steps=0"])
     assert second.exit_code == 0, second.output
     assert "resumed" in second.output
     a, b = load_checkpoint(full / "last.pt"), load_checkpoint(split / "last.pt")
-    assert a["state"]["step"] == b["state"]["step"] > 3
+    assert a["state"]["step"] == b["state"]["step"] > 4
     for key, value in a["model"].items():
         assert torch.equal(value, b["model"][key]), key
     with (split / "metrics.csv").open() as f:

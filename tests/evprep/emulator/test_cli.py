@@ -228,3 +228,22 @@ def test_existing_output_needs_overwrite(folder: Path, tmp_path: Path) -> None:
     assert output.strip() == f"Error: {out}: output exists (use --overwrite to replace it)"
     assert out.read_text() == "keep me"
     assert run("emulate", folder, "-o", out, "--frame-rate", 30, "--overwrite", "-q")[0] == 0
+
+
+def test_v2e_output_round_trips_through_the_event_file_reader(folder: Path, tmp_path: Path) -> None:
+    from evprep.sources.h5events import H5EventsSource
+
+    rec_path, v2e_path = tmp_path / "rec.h5", tmp_path / "v2e.h5"
+    for out, fmt in ((rec_path, "recording"), (v2e_path, "v2e")):
+        assert run("emulate", folder, "-o", out, "--frame-rate", 100, "--format", fmt, "--seed", 2, "-q")[0] == 0
+    with Recording(rec_path) as rec:
+        ours = EventChunk.concatenate(rec.iter_events())
+    source = H5EventsSource(v2e_path)
+    try:
+        back = EventChunk.concatenate(source.events())
+        assert source.sensor_size == (W, H)  # from the frames v2e's layout stores
+    finally:
+        source.close()
+    assert len(back) == len(ours) > 0
+    assert np.array_equal(back.x, ours.x) and np.array_equal(back.y, ours.y) and np.array_equal(back.p, ours.p)
+    assert np.abs(back.t - ours.t).max() <= 1  # v2e's float32 µs column

@@ -241,3 +241,34 @@ def test_prepare_frame_resizes_before_grey_conversion() -> None:
     assert grey.shape == (48, 64) and grey.dtype == np.uint8
     assert int(grey[0, 0]) == round(0.299 * 200)
     assert prepare_frame(np.full((48, 64), 7, np.uint8), 64, 48)[0, 0] == 7
+
+
+def test_chunks_follow_the_event_contract() -> None:
+    for timing in ("v2e", "esim"):
+        em = DvsEmulator(default_params().with_overrides(timing=timing), 96, 48, seed=1)
+        chunks = [em.step(f, T0 + k * 2000) for k, f in enumerate(texture_frames(6))]
+        events = EventChunk.concatenate(chunks)
+        assert len(events) > 0
+        assert (events.x.dtype, events.y.dtype, events.t.dtype, events.p.dtype) == (
+            np.dtype("<u2"), np.dtype("<u2"), np.dtype("<i8"), np.dtype("u1"))
+        assert events.is_time_ordered()
+        assert int(events.x.max()) < 96 and int(events.y.max()) < 48
+        assert int(events.t.min()) > T0 and int(events.t.max()) <= T0 + 5 * 2000
+
+
+def test_interpolation_never_repeats_a_time() -> None:
+    a = np.full((2, 2), 20.0, np.float32)
+    b = np.full((2, 2), 200.0, np.float32)
+    out = list(Interpolator(InterpolationConfig("linear", upsampling=10)).run([(0, a), (5, b)]))
+    times = [t for t, _ in out]
+    assert times == sorted(set(times)) and times[0] == 0 and times[-1] == 5
+
+
+def test_v2e_writer_refuses_times_beyond_uint32(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from evprep.emulator.v2e_h5 import V2eH5Writer
+    from evprep.errors import EvprepError
+
+    path = tmp_path / "long.h5"
+    with V2eH5Writer(path, t_origin_us=0) as writer, pytest.raises(EvprepError, match="does not fit v2e's uint32"):
+        writer.add_events(EventChunk.from_arrays([0], [0], [2**32 + 5], [1]))
+    assert not path.exists() and not (tmp_path / "long.h5.partial").exists()

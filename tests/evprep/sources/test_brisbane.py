@@ -227,3 +227,15 @@ def test_cli_convert_brisbane_and_errors(tmp_path):
     result = CliRunner().invoke(main, ["convert", "brisbane", "--events", str(events), "--nmea", str(missing),
                                        "-o", str(out)])
     assert result.exit_code == 1 and result.output == f"Error: {missing}: no such file\n"
+
+
+def test_bag_offset_without_overlap_uses_the_bag_index(tmp_path):
+    ev = make_events(5000, seconds=2.0)
+    bag = write_brisbane_bag(tmp_path / "traverse.bag", ev, message_us=10_000)
+    nmea = write_nmea(tmp_path / "gps.nmea", *fixes(T0 - 1_000_000))
+    src = BrisbaneSource(bag, nmea, gps_offset_s=-600.0)
+    t0, t1 = src.event_time_range()
+    assert t0 >= int(ev.t[0]) and t1 == int(ev.t[-1])  # record time = the message's last event
+    with pytest.raises(SourceError, match=r"shifted by -600\.00 s \(--gps-offset\) .* do not overlap the events"):
+        src.poses()
+    src.close()

@@ -11,7 +11,7 @@ from evprep.convert import convert
 from evprep.errors import FormatError, SourceError
 from evprep.events import EventChunk
 from evprep.recording import Recording
-from evprep.sources.ddd17 import HEADER_DTYPE, TS_OVERFLOW_SHIFT, Ddd17Source
+from evprep.sources.ddd17 import HEADER_DTYPE, TS_OVERFLOW_SHIFT, VLEN_ELEMENT_DTYPE, Ddd17Source, DirectRows
 from evprep.synth.ddd17_writer import (
     VEHICLE_CHANNELS,
     DddFileWriter,
@@ -171,10 +171,12 @@ def test_clock_alignment_recovers_a_known_offset_with_jitter(tmp_path):
 def test_a_timestamp_reset_starts_a_new_clock_epoch(tmp_path):
     ev = make_events(50_000, seconds=4.0)
     epochs = [Epoch(T0 - 1_000_000, 5_000_000), Epoch(T0 + 2_000_000, 0)]
-    written = write_ddd17(tmp_path / "rec.hdf5", ev, epochs=epochs, **gps_for(ev))
+    written = write_ddd17(tmp_path / "rec.hdf5", ev, epochs=epochs, frames=frames_for(6), **gps_for(ev))
     rec, src = open_converted(tmp_path, written.path)
     with rec:
         assert_events_equal(EventChunk.concatenate(rec.iter_events()), written.events)
+        # frames on both sides of the reset keep their host times
+        assert rec.frame_times().tolist() == [t for t, _ in written.frames] and len(written.frames) == 6
         counts = rec.counts
     assert counts["timestamp_resets"] == 1
     assert [e.offset_us for e in src.epochs] == [epochs[0].offset, epochs[1].offset]
@@ -387,3 +389,62 @@ def test_device_time_uses_the_overflow_counter():
     words = np.frombuffer(body, "<u4").reshape(-1, 2)
     assert words[:, 1].tolist() == [17, 99]
     assert words[0, 0] == (1 << 17) | (3 << 2) | (1 << 1) | 1
+
+
+# -- the direct heap reader ---------------------------------------------------------------------------------
+def test_direct_heap_reader_equals_h5py_on_every_cell(tmp_path):
+    ev = make_events(30_000)
+    written = write_ddd17(tmp_path / "rec.hdf5", ev, frames=frames_for(3), capacity_slack=3, **gps_for(ev))
+    direct, plain = Ddd17Source(written.path), Ddd17Source(written.path, direct=False)
+    assert isinstance(direct._rows, DirectRows) and not isinstance(plain._rows, DirectRows)
+    n = direct._h5["dvs/data"].shape[0]
+    for col in (0, 1, 2):
+        a, b = direct._rows.cells(0, n, col), plain._rows.cells(0, n, col)
+        assert len(a) == len(b) == n and all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    fast, slow = EventChunk.concatenate(direct.events()), EventChunk.concatenate(plain.events())
+    assert_events_equal(fast, slow)
+    assert [f.t for f in direct.frames()] == [f.t for f in plain.frames()] == [t for t, _ in written.frames]
+    assert direct.counts() == plain.counts()
+    assert direct._rows.fallbacks == 0  # the heap was read directly throughout, not through h5py
+
+
+def test_compressed_rows_are_read_through_h5py(tmp_path):
+    path = tmp_path / "rec.hdf5"
+    write_rows(path, good_rows(128))
+    with h5py.File(path, "r+") as h5:
+        rows = h5["dvs/data"][:128]
+        del h5["dvs/data"]
+        ds = h5.create_dataset("dvs/data", shape=(2048, 3), maxshape=(None, 3), chunks=(128, 3),
+                               dtype=h5py.vlen_dtype(np.uint8), compression="gzip")
+        ds[:128] = rows
+    src = Ddd17Source(path)
+    assert not isinstance(src._rows, DirectRows)
+    assert len(EventChunk.concatenate(src.events())) == 1280
+
+
+def test_truncated_file_is_a_one_line_error(tmp_path):
+    ev = make_events(20_000)
+    written = write_ddd17(tmp_path / "rec.hdf5", ev, **gps_for(ev))
+    raw = written.path.read_bytes()
+    written.path.write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(FormatError) as err:
+        Ddd17Source(written.path)
+    assert str(err.value) == f"{written.path}: not a readable HDF5 file (damaged or truncated)"
+
+
+def test_a_damaged_heap_collection_costs_only_its_packets(tmp_path):
+    ev = make_events(30_000)
+    written = write_ddd17(tmp_path / "rec.hdf5", ev, **gps_for(ev))
+    with h5py.File(written.path, "r") as h5:
+        info = h5["dvs/data"].id.get_chunk_info_by_coord((0, 0))
+    with written.path.open("r+b") as fh:
+        fh.seek(info.byte_offset)
+        elements = np.frombuffer(fh.read(info.size), VLEN_ELEMENT_DTYPE).reshape(-1, 3)
+        fh.seek(int(elements[5, 2]["collection"]))
+        fh.write(b"XXXX")  # break the GCOL signature of row 5's body collection
+    rec, _ = open_converted(tmp_path, written.path)
+    with rec:
+        counts, n = rec.counts, rec.n_events
+    assert counts["dvs_cells_unreadable"] >= 1
+    assert counts.get("packets_truncated", 0) + counts.get("packets_bad_header", 0) >= 1
+    assert 0.5 * len(written.events) < n < len(written.events)

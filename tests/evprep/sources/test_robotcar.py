@@ -235,3 +235,14 @@ def test_street_scene_and_png_writer(tmp_path: Path) -> None:
     assert np.array_equal(back, bayer_mosaic(rgb, "gbrg"))
     with pytest.raises(ValueError, match="not a Bayer pattern"):
         bayer_mosaic(rgb, "rgbb")
+
+
+def test_traversal_without_the_image_folder(tmp_path: Path) -> None:
+    trav = write_traversal(tmp_path, NAME, n_images=2)
+    for png in (trav / "stereo" / "centre").iterdir():
+        png.unlink()
+    (trav / "stereo" / "centre").rmdir()
+    with pytest.raises(SourceError, match=r"no image folder stereo/centre"):
+        RobotcarSource(trav)
+    with pytest.raises(SourceError, match=r"no mono_left.timestamps next to mono_left"):
+        RobotcarSource(trav, camera="mono_left")
