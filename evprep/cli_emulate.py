@@ -158,7 +158,7 @@ def emulate_cmd(ctx: click.Context, input_path: Path, output: Path, output_forma
         source.frames(), output, params=params, width=width, height=height, seed=kwargs["seed"],
         interpolation=interpolation, output_format=output_format, store_frames=frames, codec=compression,
         overwrite=overwrite, progress=not quiet, source_format=source.kind, source_files=files,
-        input_counts=source.counts,
+        input_counts=source.counts, input_path=input_path,
     )
     for line in summary.lines():
         click.echo(line)

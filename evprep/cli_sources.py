@@ -26,16 +26,18 @@ def _echo_summary(summary: object) -> None:
 @click.argument("recording", type=click.Path(path_type=Path))
 @output_option("Recording file to write (.h5).")
 @frames_option
+@click.option("--rotate180", is_flag=True, help="Turn events and frames of an upside-down camera (DDD20 Ford Focus).")
 @compression_option
 @overwrite_option
 @quiet_option
-def convert_ddd17(recording: Path, output: Path, frames: bool, compression: str, overwrite: bool, quiet: bool) -> None:
+def convert_ddd17(recording: Path, output: Path, frames: bool, rotate180: bool, compression: str, overwrite: bool,
+                  quiet: bool) -> None:
     """Convert a DDD17/DDD20 rec<time>.hdf5 drive (events, APS frames, GPS)."""
     from evprep.convert import convert as run_convert
     from evprep.sources.ddd17 import Ddd17Source
 
     existing_file(recording, "DDD17/DDD20 rec<time>.hdf5 file")
-    source = Ddd17Source(recording, progress=not quiet)
+    source = Ddd17Source(recording, progress=not quiet, rotate180=rotate180)
     try:
         summary = run_convert(source, output, frames=frames, codec=compression, overwrite=overwrite,
                               progress=not quiet, source_files=[recording])

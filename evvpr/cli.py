@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import click
@@ -52,23 +53,29 @@ def train(shards: Path, run_dir: Path, config_file: Path | None, overrides: tupl
           device: str, quiet: bool) -> None:
     """Train Event-VPR on the train split of SHARDS."""
     from evprep.errors import ConfigError
-    from evvpr.config import load_config
+    from evvpr.config import load_config, parse_override
 
     if resume and config_file is not None:
         raise ConfigError("--config cannot be combined with --resume: a resumed run keeps its own configuration "
                           "(only train.epochs and train.max_steps may be changed with --set)")
-    config = load_config(config_file, overrides)
+    changes: dict[str, object] = {}
     if resume:
-        allowed = {"train.epochs", "train.max_steps"}
-        bad = [o.split("=", 1)[0] for o in overrides if o.split("=", 1)[0].strip() not in allowed]
-        if bad:
-            raise ConfigError(f"--resume keeps the run's configuration; only train.epochs and train.max_steps "
-                              f"may be changed, not {bad[0]}")
+        for text in overrides:
+            section, key, value = parse_override(text)
+            if (section, key) not in (("train", "epochs"), ("train", "max_steps")):
+                raise ConfigError(f"--resume keeps the run's configuration; only train.epochs and train.max_steps "
+                                  f"may be changed, not {section}.{key}")
+            changes[key] = value
+        config = None
+    else:
+        config = load_config(config_file, overrides)
     from evvpr.train import fit
 
     shard_dir = _shard_dir(shards)
-    result = fit(shard_dir, run_dir, config, resume=resume, device_name=device, progress=not quiet,
-                 log=click.echo)
+    result = fit(shard_dir, run_dir, config, resume=resume, resume_changes=changes, device_name=device,
+                 progress=not quiet, log=click.echo)
+    if os.environ.get("RANK", "0") != "0":
+        return  # under torchrun, rank 0 reports
     best = f", best val R@5 {result.best_r5:.2f}" if result.best_r5 >= 0 else ""
     click.echo(f"{result.run_dir}: {result.steps} steps, {result.epochs_done} epochs{best} ({result.stop_reason})")
 

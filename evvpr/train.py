@@ -21,7 +21,7 @@ import math
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +35,7 @@ from tqdm import tqdm
 from evprep.errors import ConfigError, ShardError
 from evprep.shards import ShardSet
 from evvpr.checkpoint import checkpoint_config, load_checkpoint, save_checkpoint
-from evvpr.config import Config, resolve_from_manifest, to_toml
+from evvpr.config import Config, apply_values, resolve_from_manifest, to_toml
 from evvpr.data import IndexSubset, ShardDataset, Tuple, TupleDataset, collate_samples, collate_tuples
 from evvpr.evaluate import compute_descriptors, recall_table
 from evvpr.losses import batch_loss
@@ -288,12 +288,25 @@ def _payload(model: nn.Module, optimiser: torch.optim.Optimizer, scheduler: Any,
             "sensor_size": list(sensor_size), "world_size": world.size}
 
 
-def fit(shard_dir: Path, run_dir: Path, config: Config, *, resume: bool = False, device_name: str = "cpu",
-        progress: bool = True, log: Callable[[str], None] = lambda line: None) -> FitResult:
-    """Train (or resume) a run in ``run_dir`` on the shards in ``shard_dir``."""
+def fit(shard_dir: Path, run_dir: Path, config: Config | None, *, resume: bool = False,
+        resume_changes: dict[str, Any] | None = None, device_name: str = "cpu", progress: bool = True,
+        log: Callable[[str], None] = lambda line: None) -> FitResult:
+    """Train a new run in ``run_dir`` with ``config``, or resume it (``resume=True``: the run's own
+    configuration, with ``resume_changes`` — only ``epochs`` and ``max_steps`` — applied to its train section)."""
     if device_name == "cuda" and not torch.cuda.is_available():
         raise ConfigError("--device cuda, but torch sees no CUDA device")
     world = init_world(device_name)
+    if not world.main:
+        log = lambda line: None  # noqa: E731 - one process speaks for the run
+    try:
+        return _fit(shard_dir, run_dir, config, resume, resume_changes, device_name, progress, log, world)
+    finally:
+        if world.distributed and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def _fit(shard_dir: Path, run_dir: Path, config: Config | None, resume: bool, resume_changes: dict[str, Any] | None,
+         device_name: str, progress: bool, log: Callable[[str], None], world: World) -> FitResult:
     device = torch.device(f"cuda:{world.local_rank}" if device_name == "cuda" else "cpu")
     if device.type == "cuda":
         torch.cuda.set_device(device)
@@ -306,8 +319,13 @@ def fit(shard_dir: Path, run_dir: Path, config: Config, *, resume: bool = False,
         checkpoint = load_checkpoint(last_path)
         saved = checkpoint_config(checkpoint)
         # only how long to train may change on resume; everything else is the run's own configuration
-        config = replace(saved, train=replace(saved.train, epochs=config.train.epochs,
-                                              max_steps=config.train.max_steps))
+        changes = dict(resume_changes or {})
+        unknown = set(changes) - {"epochs", "max_steps"}
+        if unknown:
+            raise ConfigError(f"only train.epochs and train.max_steps may change on resume, not train.{min(unknown)}")
+        config = apply_values(saved, {"train": changes}, origin="--set") if changes else saved
+    elif config is None:
+        raise ValueError("a new run needs a configuration")
     elif last_path.exists():
         raise ConfigError("the run directory already has a checkpoint; pass --resume to continue it or choose "
                           "another --out", path=run_dir)

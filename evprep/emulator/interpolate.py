@@ -124,10 +124,12 @@ class Interpolator:
             else:
                 u = self._fixed_upsampling(t - prev[0], DEFAULT_LINEAR_RESOLUTION_US)
                 times = self._times(prev[0], t, u)
+                last_t = prev[0]
                 for j, tj in enumerate(times[:-1], start=1):
                     # Skip repeated integer times (U larger than Δ in µs): the emulator needs increasing times.
-                    if tj <= (times[j - 2] if j > 1 else prev[0]):
+                    if tj <= last_t or tj >= t:
                         continue
+                    last_t = tj
                     w = np.float32(j / u)
                     self.stats.output_frames += 1
                     yield tj, inverse_lin_log(prev_log + w * (log - prev_log))
@@ -158,8 +160,12 @@ class Interpolator:
         flows = []
         peak = 0.0
         for (_, a), (_, b) in itertools.pairwise(batch):
-            f01 = self._dis.calc(a, b, None)
-            f10 = self._dis.calc(b, a, None)
+            try:
+                f01 = self._dis.calc(a, b, None)
+                f10 = self._dis.calc(b, a, None)
+            except cv2.error as err:
+                raise ConfigError(f"optical flow failed on {a.shape[1]}x{a.shape[0]} frames (DIS needs frames of "
+                                  f"at least 12 px): {str(err).strip().splitlines()[-1]}") from None
             peak = max(peak, float(np.sqrt((f01**2).sum(-1)).max()), float(np.sqrt((f10**2).sum(-1)).max()))
             flows.append((f01, f10))
         # v2e's automatic rule: about 1 px of motion per interpolated frame, at least 2 frames per pair.
@@ -178,7 +184,7 @@ class Interpolator:
             a_f, b_f = a.astype(np.float32), b.astype(np.float32)
             last_t = ta
             for j, tj in enumerate(times[:-1], start=1):
-                if tj <= last_t:
+                if tj <= last_t or tj >= tb:
                     continue
                 s = j / u
                 # SuperSloMo's linear-time approximation of the flows from the intermediate frame.

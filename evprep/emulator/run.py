@@ -89,6 +89,7 @@ def emulate_to_file(
     source_files: list[Path] | None = None,
     input_counts: dict[str, int] | None = None,
     extra_attrs: dict[str, Any] | None = None,
+    input_path: Path | None = None,
 ) -> EmulateSummary:
     """Emulate ``frames`` (absolute µs, grey or BGR images of any size) and write ``output`` atomically."""
     if output_format not in OUTPUT_FORMATS:
@@ -97,7 +98,7 @@ def emulate_to_file(
     iterator = iter(frames)
     first = next(iterator, None)
     if first is None:
-        raise EvprepError("no readable frames", path=source_files[0] if source_files else None)
+        raise EvprepError("no readable frames", path=input_path)
     if width is None or height is None:
         h, w = first[1].shape[:2]
         width, height = width or w, height or h

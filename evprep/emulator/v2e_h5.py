@@ -56,7 +56,7 @@ class V2eH5Writer:
         self._n = 0
         self._with_frames = frames
         self._n_frames = 0
-        self._pending_frames: list[tuple[int, np.ndarray]] = []
+        self._pending_frames: list[tuple[int, int]] = []  # (frame number, µs) awaiting frame_idx
         self._closed = False
 
     @property
@@ -84,25 +84,13 @@ class V2eH5Writer:
     def add_frame(self, t_us: int, image: np.ndarray) -> None:
         """One input frame (``--ddd_output``), added before the events after it.
 
-        Its ``frame_idx`` (the number of events up to and including its time) is known once an event after
-        it arrives, so frames wait in a small queue until then (or until :meth:`commit`).
+        The image and its time are written at once; its ``frame_idx`` (the number of events up to and
+        including its time) is filled in when an event after it arrives, or at :meth:`commit`. Only the
+        times of such frames wait in memory.
         """
-        if self._with_frames:
-            self._pending_frames.append((int(t_us), np.asarray(image, np.uint8)))
-
-    def _resolve_frames(self, chunk: EventChunk | None) -> None:
-        while self._pending_frames:
-            t_us, image = self._pending_frames[0]
-            if chunk is None:
-                index = self.n_events
-            elif len(chunk) and int(chunk.t[-1]) > t_us:
-                index = self.n_events - len(chunk) + int(np.searchsorted(chunk.t, t_us, side="right"))
-            else:
-                return
-            self._pending_frames.pop(0)
-            self._write_frame(t_us, image, index)
-
-    def _write_frame(self, t_us: int, image: np.ndarray, index: int) -> None:
+        if not self._with_frames:
+            return
+        image = np.asarray(image, np.uint8)
         if "frame" not in self._h5:
             h, w = image.shape
             self._h5.create_dataset("frame", shape=(0, h, w), maxshape=(None, h, w), dtype="u1",
@@ -111,11 +99,24 @@ class V2eH5Writer:
             self._h5.create_dataset("frame_idx", shape=(0,), maxshape=(None,), dtype="<u8", chunks=(4096,))
         k = self._n_frames
         for name, value in (("frame", image), ("frame_ts", v2e_time_us(np.array([t_us - self.t_origin_us]))[0]),
-                            ("frame_idx", np.uint64(index))):
+                            ("frame_idx", np.uint64(0))):
             ds = self._h5[name]
             ds.resize((k + 1, *ds.shape[1:]))
             ds[k] = value
         self._n_frames += 1
+        self._pending_frames.append((k, int(t_us)))
+
+    def _resolve_frames(self, chunk: EventChunk | None) -> None:
+        while self._pending_frames:
+            k, t_us = self._pending_frames[0]
+            if chunk is None:
+                index = self.n_events
+            elif len(chunk) and int(chunk.t[-1]) > t_us:
+                index = self.n_events - len(chunk) + int(np.searchsorted(chunk.t, t_us, side="right"))
+            else:
+                return
+            self._pending_frames.pop(0)
+            self._h5["frame_idx"][k] = np.uint64(index)
 
     def _flush(self) -> None:
         if not self._pending:

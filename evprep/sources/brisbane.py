@@ -317,7 +317,7 @@ class BrisbaneSource:
         """APS frames of the bag's ``/dvs/image_raw`` (parquet files carry none)."""
         if self._bag is None:
             return
-        from evprep.sources.mvsec import _image_to_grey
+        from evprep.sources.rosbag import image_to_grey
 
         conns = topic_connections(self._bag, self.image_topic)
         if not conns:
@@ -328,7 +328,7 @@ class BrisbaneSource:
         skipped = 0
         for _conn, t_ns, raw in self._bag.messages(connections=conns):
             msg = deserialize(raw, IMAGE)
-            image = _image_to_grey(msg)
+            image = image_to_grey(msg)
             if image is None or image.shape != (height, width):
                 skipped += 1
                 continue

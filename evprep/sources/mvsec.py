@@ -28,6 +28,7 @@ from evprep.sources.rosbag import (
     available_topics,
     check_topic_type,
     deserialize,
+    image_to_grey,
     open_bag,
     stamp_us,
     topic_connections,
@@ -195,7 +196,7 @@ class MvsecBagSource:
         skipped = 0
         for _conn, t_ns, raw in self._data.messages(connections=conns):
             msg = deserialize(raw, IMAGE)
-            image = _image_to_grey(msg)
+            image = image_to_grey(msg)
             if image is None or image.shape != (height, width):
                 skipped += 1
                 continue
@@ -221,23 +222,6 @@ class MvsecBagSource:
         self._data.close()
         if self._gt is not None:
             self._gt.close()
-
-
-def _image_to_grey(msg: Any) -> np.ndarray | None:
-    data = np.asarray(msg.data, dtype=np.uint8)
-    h, w, step = int(msg.height), int(msg.width), int(msg.step)
-    if len(data) < h * step:
-        return None
-    enc = str(msg.encoding).lower()
-    rows = data[: h * step].reshape(h, step)
-    if enc in ("mono8", "8uc1"):
-        return rows[:, :w].copy()
-    if enc in ("bgr8", "rgb8"):
-        import cv2
-
-        rgb = rows[:, : 3 * w].reshape(h, w, 3)
-        return cv2.cvtColor(rgb, cv2.COLOR_BGR2GRAY if enc == "bgr8" else cv2.COLOR_RGB2GRAY)
-    return None
 
 
 class MvsecHdf5Source:

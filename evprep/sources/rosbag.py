@@ -217,3 +217,21 @@ def stamp_us(header: Any, record_ns: int) -> int:
     if stamp.sec == 0 and stamp.nanosec == 0:
         return record_ns // 1000
     return int(stamp.sec) * 1_000_000 + int(stamp.nanosec) // 1000
+
+
+def image_to_grey(msg: Any) -> np.ndarray | None:
+    """A deserialised sensor_msgs/Image as a grey uint8 (H, W) array; None for encodings we do not read."""
+    data = np.asarray(msg.data, dtype=np.uint8)
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    if len(data) < h * step:
+        return None
+    enc = str(msg.encoding).lower()
+    rows = data[: h * step].reshape(h, step)
+    if enc in ("mono8", "8uc1"):
+        return rows[:, :w].copy()
+    if enc in ("bgr8", "rgb8"):
+        import cv2
+
+        rgb = rows[:, : 3 * w].reshape(h, w, 3)
+        return cv2.cvtColor(rgb, cv2.COLOR_BGR2GRAY if enc == "bgr8" else cv2.COLOR_RGB2GRAY)
+    return None

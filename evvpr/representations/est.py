@@ -1,8 +1,9 @@
 """The learnable EST voxel grid (Gehrig et al. 2019; the paper's event representation).
 
 Each event (x, y, t, p), t ∈ [0, 1] inside its bin, adds t · k(t − c/(C−1)) to time channel c of its
-polarity plane, where k is an MLP 1 → 30 → 30 → 1 with LeakyReLU(0.1), initialised to the trilinear kernel: exactly
-(default, :func:`set_trilinear`) or by regression as the reference does (:func:`fit_trilinear`). Output (B, 2C, H, W): the first C channels OFF, the last C ON [ref].
+polarity plane, where k is an MLP 1 → 30 → 30 → 1 with LeakyReLU(0.1), initialised to the trilinear
+kernel: exactly (default, :func:`set_trilinear`) or by regression as the reference does
+(:func:`fit_trilinear`). Output (B, 2C, H, W): the first C channels OFF, the last C ON [ref].
 
 Two formulations of the same function:
 

@@ -39,7 +39,7 @@ def test_shard_dataset_reads_bins(tiny_shards):
     sample = ds[5]
     n = int(shards.bins["n_events"].iloc[5])
     assert sample.events.shape == (n, 4)
-    assert 0.0 <= sample.events[:, 2].min() and sample.events[:, 2].max() <= 1.0
+    assert sample.events[:, 2].min() >= 0.0 and sample.events[:, 2].max() <= 1.0
     assert set(np.unique(sample.events[:, 3])) <= {-1.0, 1.0}
     width, height = shards.sensor_size
     assert sample.events[:, 0].max() < width and sample.events[:, 1].max() < height

@@ -64,7 +64,7 @@ def test_backbones_take_any_channels_and_drop_the_head(name, dim):
 
 
 def test_resnet34_gives_7x7x512_at_224():
-    net, d = build_backbone("resnet34", 18, "")
+    net, _ = build_backbone("resnet34", 18, "")
     assert net(torch.zeros(1, 18, 224, 224)).shape == (1, 512, 7, 7)
     conv = net[0]
     assert (conv.in_channels, conv.kernel_size, conv.stride, conv.bias) == (18, (7, 7), (2, 2), None)
@@ -81,7 +81,7 @@ def test_local_weights_file(tmp_path):
         build_backbone("resnet18", 2, str(tmp_path / "missing.pth"))
     bad = tmp_path / "bad.pth"
     bad.write_bytes(b"not a torch file")
-    with pytest.raises(ConfigError, match="bad.pth: model.weights: cannot read a state_dict"):
+    with pytest.raises(ConfigError, match=r"bad\.pth: model\.weights: cannot read a state_dict"):
         build_backbone("resnet18", 2, str(bad))
     other = tmp_path / "vgg.pth"
     torch.save(torchvision.models.alexnet(weights=None).state_dict(), other)

@@ -166,7 +166,7 @@ def test_custom_crop_and_resize():
     assert InputTransform(ModelConfig(input="custom"), (8, 6))(grid).shape == (1, 1, 6, 8)
     from evprep.errors import ConfigError
 
-    with pytest.raises(ConfigError, match="model.crop: crop 7x6 is larger than the sensor 6x8"):
+    with pytest.raises(ConfigError, match=r"model\.crop: crop 7x6 is larger than the sensor 6x8"):
         InputTransform(ModelConfig(input="custom", crop="7x6"), (8, 6))
 
 

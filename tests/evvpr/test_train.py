@@ -55,7 +55,7 @@ def test_eval_writes_recalls(trained_run, tiny_shards, tmp_path):
     assert result.exit_code == 0, result.output
     assert "without a database bin within 20 m (counted as misses)" in result.output
     data = json.loads((tmp_path / "ev" / "recalls.json").read_text())
-    overall = [r for r in data["rows"] if r["recording"] == "all"][0]
+    overall = next(r for r in data["rows"] if r["recording"] == "all")
     assert overall["queries"] == 46 and 0 <= overall["R@1"] <= overall["R@5"] <= overall["R@20"] <= 100
     assert {r["recording"] for r in data["rows"]} == {"trav0", "trav1", "all"}
     assert (tmp_path / "ev" / "recalls.csv").read_text().startswith("recording,queries,without_positive,R@1,R@5")

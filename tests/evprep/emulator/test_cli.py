@@ -220,6 +220,16 @@ def test_bad_inputs(tmp_path: Path) -> None:
     assert output.strip() == f"Error: {tmp_path / 'nope'}: no such file or folder"
 
 
+def test_folder_of_unreadable_images(tmp_path: Path) -> None:
+    d = tmp_path / "broken"
+    d.mkdir()
+    (d / "a.png").write_bytes(b"not a png")
+    code, output = run("emulate", d, "-o", tmp_path / "o.h5", "--frame-rate", 30, "-q")
+    assert code == 1
+    assert output.strip() == f"Error: {d}: no readable frames"
+    assert not (tmp_path / "o.h5").exists()
+
+
 def test_existing_output_needs_overwrite(folder: Path, tmp_path: Path) -> None:
     out = tmp_path / "out.h5"
     out.write_text("keep me")

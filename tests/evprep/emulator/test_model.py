@@ -125,15 +125,17 @@ def test_esim_refractory_and_counts_match_grid_totals_without_refractory() -> No
 
 
 def test_photoreceptor_noise_gives_balanced_noise_near_the_target_rate() -> None:
-    params = DvsParams(sigma_thres=0.0, cutoff_hz=30.0, leak_rate_hz=0.0, shot_noise_rate_hz=5.0,
+    target_hz = 10.0
+    params = DvsParams(sigma_thres=0.03, cutoff_hz=100.0, leak_rate_hz=0.0, shot_noise_rate_hz=target_hz,
                        refractory_period_s=0.0, photoreceptor_noise=True)
-    em = DvsEmulator(params, 64, 64, seed=1)
-    frame = np.full((64, 64), 128, np.uint8)
-    events = EventChunk.concatenate([em.step(frame, T0 + k * 1000) for k in range(2001)])
-    rate = len(events) / 64**2 / 2.0
+    em = DvsEmulator(params, 32, 32, seed=1)
+    frame = np.full((32, 32), 128, np.uint8)
+    frames, dt_us = 3000, 200  # 5 kHz sampling, well inside the filter's band
+    events = EventChunk.concatenate([em.step(frame, T0 + k * dt_us) for k in range(frames + 1)])
+    rate = len(events) / 32**2 / (frames * dt_us / 1e6)
     assert em.stats.shot_on_events == 0  # it replaces shot noise
-    assert 0.5 < rate < 50  # of the order of the 5 Hz target (an empirical fit, not exact)
-    assert (events.p == 1).mean() == pytest.approx(0.5, abs=0.05)
+    assert 0.7 * target_hz < rate < 1.4 * target_hz  # v2e's empirical fit (measured ≈ 10.3 Hz here)
+    assert (events.p == 1).mean() == pytest.approx(0.5, abs=0.03)
 
 
 def test_step_rejects_bad_frames_and_times() -> None:
@@ -257,11 +259,17 @@ def test_chunks_follow_the_event_contract() -> None:
 
 
 def test_interpolation_never_repeats_a_time() -> None:
-    a = np.full((2, 2), 20.0, np.float32)
-    b = np.full((2, 2), 200.0, np.float32)
-    out = list(Interpolator(InterpolationConfig("linear", upsampling=10)).run([(0, a), (5, b)]))
-    times = [t for t, _ in out]
-    assert times == sorted(set(times)) and times[0] == 0 and times[-1] == 5
+    a = np.full((16, 16), 20.0, np.float32)
+    b = np.full((16, 16), 200.0, np.float32)
+    for dt in (1, 5):
+        for mode in ("linear", "flow"):
+            frames = [(0, a.astype(np.uint8)), (dt, b.astype(np.uint8)), (2 * dt, a.astype(np.uint8))]
+            out = list(Interpolator(InterpolationConfig(mode, upsampling=10)).run(frames))
+            times = [t for t, _ in out]
+            assert times == sorted(set(times)) and times[0] == 0 and times[-1] == 2 * dt
+            assert dt in times
+    with pytest.raises(ConfigError, match="optical flow failed on 4x4 frames"):
+        list(Interpolator(InterpolationConfig("flow")).run([(0, a[:4, :4]), (10, b[:4, :4])]))
 
 
 def test_v2e_writer_refuses_times_beyond_uint32(tmp_path) -> None:  # type: ignore[no-untyped-def]

@@ -11,7 +11,8 @@ from evprep.convert import convert
 from evprep.errors import FormatError, SourceError
 from evprep.events import EventChunk
 from evprep.recording import Recording
-from evprep.sources.ddd17 import HEADER_DTYPE, TS_OVERFLOW_SHIFT, VLEN_ELEMENT_DTYPE, Ddd17Source, DirectRows
+from evprep.sources.ddd17 import HEADER_DTYPE, TS_OVERFLOW_SHIFT, Ddd17Source
+from evprep.sources.h5vlen import VLEN_ELEMENT_DTYPE, DirectRows
 from evprep.synth.ddd17_writer import (
     VEHICLE_CHANNELS,
     DddFileWriter,
@@ -448,3 +449,16 @@ def test_a_damaged_heap_collection_costs_only_its_packets(tmp_path):
     assert counts["dvs_cells_unreadable"] >= 1
     assert counts.get("packets_truncated", 0) + counts.get("packets_bad_header", 0) >= 1
     assert 0.5 * len(written.events) < n < len(written.events)
+
+
+def test_rotate180_turns_events_and_frames(tmp_path):
+    ev = make_events(20_000)
+    written = write_ddd17(tmp_path / "rec.hdf5", ev, frames=frames_for(2), **gps_for(ev))
+    out = tmp_path / "turned.h5"
+    result = CliRunner().invoke(main, ["convert", "ddd17", str(written.path), "-o", str(out), "-q", "--rotate180"])
+    assert result.exit_code == 0, result.output
+    with Recording(out) as rec:
+        back = EventChunk.concatenate(rec.iter_events())
+        assert np.array_equal(back.x, 345 - written.events.x) and np.array_equal(back.y, 259 - written.events.y)
+        assert np.array_equal(back.t, written.events.t)
+        assert np.array_equal(rec.frame(1), written.frames[1][1][::-1, ::-1])

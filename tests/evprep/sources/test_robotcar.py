@@ -14,6 +14,7 @@ from evprep.cli import main
 from evprep.emulator import params_from_preset, prepare_frame
 from evprep.errors import FormatError, SourceError
 from evprep.recording import Recording
+from evprep.sources.base import Source
 from evprep.sources.robotcar import CAMERAS, RobotcarSource, read_positions
 from evprep.synth.robotcar_writer import (
     GPS_HEADER,
@@ -102,6 +103,7 @@ def test_source_events_are_deterministic_and_frames_without_event_pass(traversal
 
     assert np.array_equal(events(), events())
     with RobotcarSource(traversal, width=64, height=48) as src:
+        assert isinstance(src, Source)
         frames = list(src.frames())  # no event pass: decoded directly
         assert len(frames) == 6 and frames[0].image.shape == (48, 64)
         assert src.counts()["images_missing"] == 1
