@@ -85,9 +85,19 @@ def barrier(world: World) -> None:
         dist.barrier()
 
 
+def sync_buffers(model: nn.Module, world: World) -> None:
+    """Copy rank 0's buffers (BatchNorm running statistics) to every rank. DDP broadcasts them before each
+    training forward, but each rank's own forward then updates them with its own batch, so after training
+    steps the ranks' eval-mode networks differ unless synchronised."""
+    if world.distributed:
+        for buffer in model.buffers():
+            dist.broadcast(buffer, src=0)
+
+
 def sharded_descriptors(model: nn.Module, dataset: ShardDataset, rows: np.ndarray, world: World, config: Config,
                         device: torch.device, progress: bool, desc: str) -> np.ndarray:
     """Descriptors of ``rows``, each rank computing rows[rank::world], gathered back into order."""
+    sync_buffers(model, world)
     mine = rows[world.rank::world.size]
     part = compute_descriptors(model, dataset, mine, batch_size=config.train.cache_batch_size, device=device,
                                num_workers=config.train.num_workers, progress=progress and world.main, desc=desc,
