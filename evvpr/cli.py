@@ -110,7 +110,8 @@ def eval_cmd(run: Path, shards: Path, split: str, out_dir: Path | None, phi: flo
     result = evaluate_shards(model, shard_set, split, phi_m=phi_m, ns=config.eval.recall_n,
                              no_positive=no_positive or config.eval.no_positive,
                              batch_size=batch_size or config.eval.batch_size, device=torch_device,
-                             frames=config.model.representation == "frames", progress=not quiet)
+                             frames=config.model.representation == "frames",
+                             num_workers=config.train.num_workers, progress=not quiet)
     if out_dir is None:
         out_dir = (run if run.is_dir() else ckpt.parent) / f"eval-{split}"
     write_recalls(result, out_dir)
@@ -148,7 +149,8 @@ def embed(run: Path, shards: Path, output: Path, split: str, batch_size: int | N
     rows = split_rows(shard_set.bins, split)
     dataset = ShardDataset(shard_set, frames=config.model.representation == "frames")
     descriptors = compute_descriptors(model, dataset, rows, batch_size=batch_size or config.eval.batch_size,
-                                      device=torch_device, progress=not quiet, desc="descriptors")
+                                      device=torch_device, num_workers=config.train.num_workers,
+                                      progress=not quiet, desc="descriptors")
     write_embeddings(output, descriptors, shard_set.bins.iloc[rows], checkpoint=ckpt, crs=shard_set.crs,
                      config_toml=to_toml(config))
     click.echo(f"{output}: {len(rows)} descriptors of dimension {descriptors.shape[1] if len(rows) else 0} "

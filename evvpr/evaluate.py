@@ -176,7 +176,7 @@ def split_rows(bins: pd.DataFrame, split: str, role: int | None = None) -> np.nd
 
 def evaluate_shards(model: torch.nn.Module, shards, split: str, *, phi_m: float, ns: Sequence[int],
                     no_positive: str, batch_size: int, device: torch.device, frames: bool = False,
-                    progress: bool = False) -> RecallTable:
+                    num_workers: int = 0, progress: bool = False) -> RecallTable:
     """Recall@N of the split's queries against the split's database."""
     from evprep.errors import ShardError
 
@@ -187,9 +187,9 @@ def evaluate_shards(model: torch.nn.Module, shards, split: str, *, phi_m: float,
                          "evaluation needs both", path=shards.directory)
     dataset = ShardDataset(shards, frames=frames)
     db = compute_descriptors(model, dataset, db_rows, batch_size=batch_size, device=device, progress=progress,
-                             desc="database")
+                             desc="database", num_workers=num_workers)
     queries = compute_descriptors(model, dataset, q_rows, batch_size=batch_size, device=device, progress=progress,
-                                  desc="queries")
+                                  desc="queries", num_workers=num_workers)
     xy = bins[["easting", "northing"]].to_numpy(dtype=np.float64)
     return recall_table(queries, db, xy[q_rows], xy[db_rows], bins["recording"].to_numpy()[q_rows], phi_m, ns,
                         no_positive)

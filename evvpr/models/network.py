@@ -26,7 +26,11 @@ class EventVPRNet(nn.Module):
 
     def local_features(self, batch: EventBatch) -> torch.Tensor:
         """(B, D, h, w) backbone features (what NetVLAD aggregates; used for its k-means initialisation)."""
-        return self.backbone(self.input_transform(self.representation(batch)))
+        # the representation always runs in float32: under AMP the kernel MLP (and the fast EST's table)
+        # would otherwise be evaluated in bfloat16, three significant digits
+        with torch.autocast(device_type=batch.events.device.type, enabled=False):
+            grid = self.representation(batch)
+        return self.backbone(self.input_transform(grid))
 
     def forward(self, batch: EventBatch) -> torch.Tensor:
         return self.netvlad(self.local_features(batch))

@@ -6,7 +6,10 @@ from pathlib import Path
 
 import pytest
 
-torch = pytest.importorskip("torch")  # the trainer's dependencies are the `train` extra
+try:
+    import torch
+except ImportError:  # the trainer's dependencies are the `train` extra: without them there is nothing to test
+    collect_ignore_glob = ["test_*.py"]
 
 
 @pytest.fixture(scope="session")

@@ -33,6 +33,7 @@ def trained_run(tiny_shards, tmp_path_factory) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_train_writes_the_run_directory(trained_run):
     names = {p.name for p in trained_run.iterdir()}
     assert {"config.toml", "metrics.csv", "last.pt", "best.pt"} <= names
@@ -50,6 +51,7 @@ def test_train_writes_the_run_directory(trained_run):
     assert torch.load(trained_run / "best.pt", weights_only=True)["format"] == "evvpr.checkpoint"
 
 
+@pytest.mark.slow
 def test_eval_writes_recalls(trained_run, tiny_shards, tmp_path):
     result = run(["eval", str(trained_run), str(tiny_shards), "-o", str(tmp_path / "ev"), "-q"])
     assert result.exit_code == 0, result.output
@@ -62,6 +64,7 @@ def test_eval_writes_recalls(trained_run, tiny_shards, tmp_path):
     assert (tmp_path / "ev" / "recall_at_n.png").stat().st_size > 1000
 
 
+@pytest.mark.slow
 def test_embed_writes_descriptors(trained_run, tiny_shards, tmp_path):
     out = tmp_path / "d.h5"
     result = run(["embed", str(trained_run / "last.pt"), str(tiny_shards), "-o", str(out), "--split", "test", "-q"])
@@ -98,6 +101,7 @@ def test_resume_gives_the_same_weights(tiny_shards, tmp_path):
     assert steps == sorted(set(steps))  # no duplicated rows after the resume
 
 
+@pytest.mark.slow
 def test_cli_refusals(tiny_shards, trained_run, tmp_path):
     r = run(["train", str(tiny_shards), "--out", str(trained_run), "--config", TINY, "-q"])
     assert r.exit_code == 1
@@ -125,3 +129,32 @@ def test_cli_refusals(tiny_shards, trained_run, tmp_path):
 def test_help_lists_the_commands():
     r = run(["--help"])
     assert all(name in r.output for name in ("train", "eval", "embed"))
+
+
+@pytest.mark.slow
+def test_cache_is_refreshed_every_cache_refresh_queries_with_current_weights(tiny_shards, tmp_path, monkeypatch):
+    import evvpr.train as train_module
+    from evvpr.config import load_config
+
+    calls: list[tuple[str, float]] = []
+    original = train_module.sharded_descriptors
+
+    def spy(model, dataset, rows, world, config, device, progress, desc):
+        calls.append((desc, float(sum(p.detach().double().sum() for p in model.parameters()))))
+        return original(model, dataset, rows, world, config, device, progress, desc)
+
+    monkeypatch.setattr(train_module, "sharded_descriptors", spy)
+    config = load_config(Path(TINY), ["train.epochs=1", "train.queries_per_epoch=12", "mining.cache_refresh=4",
+                                      "train.val_fraction=0", "model.resize=24x32", "train.kmeans_samples=400",
+                                      "train.batch_size=1"])
+    result = train_module.fit(tiny_shards, tmp_path / "run", config, progress=False)
+    refreshes = [c for c in calls if c[0] == "cache: database"]
+    assert len(refreshes) == 3  # 12 queries, a refresh before each 4
+    assert result.steps > 0
+    assert len({weights for _, weights in refreshes}) == 3  # each refresh saw the weights of its time
+
+
+def test_resume_refuses_a_config_file(tiny_shards, tmp_path):
+    r = run(["train", str(tiny_shards), "--out", str(tmp_path), "--resume", "--config", TINY, "-q"])
+    assert r.exit_code == 1
+    assert r.output.startswith("Error: --config cannot be combined with --resume")
