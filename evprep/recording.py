@@ -25,7 +25,6 @@ import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from types import TracebackType
 from typing import Any
 
 import h5py
@@ -33,6 +32,7 @@ import hdf5plugin
 import numpy as np
 
 from evprep import __version__
+from evprep.atomic import PartialFileWriter
 from evprep.errors import EvprepError, FormatError
 from evprep.events import EventChunk, MsIndexBuilder
 from evprep.geo import LOCAL_CRS, PoseTrack
@@ -80,11 +80,7 @@ CODECS: dict[str, Codec] = {
 DEFAULT_CODEC = "blosc-lz4"
 
 
-def partial_path(path: Path) -> Path:
-    return path.with_name(path.name + ".partial")
-
-
-class RecordingWriter:
+class RecordingWriter(PartialFileWriter):
     """Streams one recording file; use as a context manager and call :meth:`commit` at the end.
 
     Leaving the ``with`` block without ``commit()`` (an exception, an interrupt) deletes the partial file.
@@ -100,19 +96,12 @@ class RecordingWriter:
         codec: str = DEFAULT_CODEC,
         overwrite: bool = False,
     ) -> None:
-        self.path = Path(path)
-        if self.path.exists() and not overwrite:
-            raise EvprepError("output exists (use --overwrite to replace it)", path=self.path)
         if codec not in CODECS:
             raise EvprepError(f"unknown compression {codec!r}; choose one of {', '.join(CODECS)}")
-        if not self.path.parent.is_dir():
-            raise EvprepError("output folder does not exist", path=self.path.parent)
+        partial = self._start(Path(path), overwrite)
         self.codec = CODECS[codec]
         self.sensor_size = sensor_size
-        self._tmp = partial_path(self.path)
-        self._tmp.unlink(missing_ok=True)  # left over by an interrupted run: start again
-        self._h5 = h5py.File(self._tmp, "w")
-        self._closed = False
+        self._h5 = h5py.File(partial, "w")
         self._n_events = 0
         self._written = 0
         self._pending: list[EventChunk] = []
@@ -246,25 +235,10 @@ class RecordingWriter:
         self._h5.create_dataset("t_offset", data=np.int64(t_rel_offset), track_times=False)
         self._h5.create_dataset("ms_to_idx", data=self._ms.finish(), track_times=False)
         self._h5.attrs["counts"] = json.dumps(self._counts, sort_keys=True)
+        return self._publish()
+
+    def _close_handle(self) -> None:
         self._h5.close()
-        self._closed = True
-        os.replace(self._tmp, self.path)
-        return self.path
-
-    def abort(self) -> None:
-        if not self._closed:
-            self._h5.close()
-            self._closed = True
-        self._tmp.unlink(missing_ok=True)
-
-    def __enter__(self) -> RecordingWriter:
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        if not self._closed:
-            self.abort()
 
 
 class Recording:

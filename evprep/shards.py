@@ -33,6 +33,7 @@ import numpy as np
 import pandas as pd
 
 from evprep import __version__
+from evprep.atomic import atomic_path, write_text_atomic
 from evprep.errors import ShardError
 from evprep.recording import CODECS
 
@@ -165,14 +166,8 @@ class ShardWriter:
         """Write ``<name>.partial``, then rename it; returns the shard's manifest entry."""
         final = self.directory / self.relative
         final.parent.mkdir(parents=True, exist_ok=True)
-        tmp = final.with_name(final.name + ".partial")
-        tmp.unlink(missing_ok=True)
-        try:
+        with atomic_path(final) as tmp:
             self._write(tmp)
-            os.replace(tmp, final)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
         self._committed = True
         return ShardInfo(self.relative, self.split, sha256_file(final), len(self), self.n_events,
                          final.stat().st_size)
@@ -235,15 +230,8 @@ class ShardWriter:
 
 def write_manifest(directory: Path, manifest: dict[str, Any]) -> Path:
     """Write ``manifest.json`` atomically (temporary name, fsync, rename): the dataset's commit point."""
-    final = directory / MANIFEST_NAME
-    tmp = final.with_name(final.name + ".partial")
     text = json.dumps(manifest, indent=2, sort_keys=False, allow_nan=False)
-    with open(tmp, "w", encoding="utf-8") as fh:
-        fh.write(text + "\n")
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, final)
-    return final
+    return write_text_atomic(directory / MANIFEST_NAME, text + "\n", fsync=True)
 
 
 def read_manifest(directory: str | os.PathLike[str]) -> dict[str, Any]:

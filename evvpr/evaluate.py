@@ -19,6 +19,7 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
+from evprep.atomic import atomic_path, write_text_atomic
 from evvpr.data import IndexSubset, ShardDataset, collate_samples
 from evvpr.mining import neighbours_within
 
@@ -99,6 +100,13 @@ def recall_table(query_desc: np.ndarray, db_desc: np.ndarray, query_xy: np.ndarr
                  query_recordings: Sequence[str], phi_m: float, ns: Sequence[int], no_positive: str) -> RecallTable:
     """Recall@N overall and per query recording against the whole database."""
     ranked = rank_database(query_desc, db_desc, max(ns))
+    return ranked_recall_table(ranked, query_xy, db_xy, query_recordings, phi_m, ns, no_positive)
+
+
+def ranked_recall_table(ranked: np.ndarray, query_xy: np.ndarray, db_xy: np.ndarray,
+                        query_recordings: Sequence[str], phi_m: float, ns: Sequence[int],
+                        no_positive: str) -> RecallTable:
+    """Recall@N from (Q, ≥max N) ranked database positions of any method (descriptors, SeqSLAM, ...)."""
     true_positives = neighbours_within(query_xy, db_xy, phi_m)
     recordings = np.asarray(query_recordings, dtype=object)
     rows = []
@@ -116,12 +124,9 @@ def write_recalls(result: RecallTable, out_dir: Path) -> list[Path]:
     """recalls.csv, recalls.json and recall_at_n.png in ``out_dir`` (each written to a temporary name, renamed)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     csv_path, json_path, png_path = out_dir / "recalls.csv", out_dir / "recalls.json", out_dir / "recall_at_n.png"
-    tmp = csv_path.with_suffix(".csv.partial")
-    result.table.to_csv(tmp, index=False, float_format="%.2f")
-    os.replace(tmp, csv_path)
-    tmp = json_path.with_suffix(".json.partial")
-    tmp.write_text(json.dumps(result.to_json(), indent=2), encoding="utf-8")
-    os.replace(tmp, json_path)
+    with atomic_path(csv_path) as tmp:
+        result.table.to_csv(tmp, index=False, float_format="%.2f")
+    write_text_atomic(json_path, json.dumps(result.to_json(), indent=2))
 
     import matplotlib
 
@@ -141,10 +146,9 @@ def write_recalls(result: RecallTable, out_dir: Path) -> list[Path]:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    tmp = png_path.with_suffix(".partial.png")
-    fig.savefig(tmp, dpi=120)
+    with atomic_path(png_path) as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
     plt.close(fig)
-    os.replace(tmp, png_path)
     return [csv_path, json_path, png_path]
 
 

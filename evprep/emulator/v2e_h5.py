@@ -14,11 +14,11 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from types import TracebackType
 
 import h5py
 import numpy as np
 
+from evprep.atomic import PartialFileWriter
 from evprep.errors import EvprepError
 from evprep.events import EventChunk
 
@@ -33,20 +33,14 @@ def v2e_time_us(t_rel_us: np.ndarray) -> np.ndarray:
     return (seconds * np.float32(1e6)).astype(np.uint32)
 
 
-class V2eH5Writer:
+class V2eH5Writer(PartialFileWriter):
     """Streams events (and optionally frames) into a v2e-layout HDF5 file; call :meth:`commit` at the end."""
 
     def __init__(self, path: str | os.PathLike[str], *, t_origin_us: int, overwrite: bool = False,
                  frames: bool = False) -> None:
-        self.path = Path(path)
-        if self.path.exists() and not overwrite:
-            raise EvprepError("output exists (use --overwrite to replace it)", path=self.path)
-        if not self.path.parent.is_dir():
-            raise EvprepError("output folder does not exist", path=self.path.parent)
+        partial = self._start(Path(path), overwrite)
         self.t_origin_us = int(t_origin_us)
-        self._tmp = self.path.with_name(self.path.name + ".partial")
-        self._tmp.unlink(missing_ok=True)
-        self._h5 = h5py.File(self._tmp, "w")
+        self._h5 = h5py.File(partial, "w")
         self._h5.attrs["t_offset_us"] = np.int64(self.t_origin_us)
         self._events = self._h5.create_dataset(
             "events", shape=(0, 4), maxshape=(None, 4), dtype="<u4", chunks=(V2E_CHUNK_ROWS, 4), compression="gzip"
@@ -57,7 +51,6 @@ class V2eH5Writer:
         self._with_frames = frames
         self._n_frames = 0
         self._pending_frames: list[tuple[int, int]] = []  # (frame number, µs) awaiting frame_idx
-        self._closed = False
 
     @property
     def n_events(self) -> int:
@@ -127,24 +120,10 @@ class V2eH5Writer:
         self._n += len(rows)
         self._pending, self._pending_rows = [], 0
 
+    def _close_handle(self) -> None:
+        self._h5.close()
+
     def commit(self) -> Path:
         self._resolve_frames(None)
         self._flush()
-        self._h5.close()
-        self._closed = True
-        os.replace(self._tmp, self.path)
-        return self.path
-
-    def abort(self) -> None:
-        if not self._closed:
-            self._h5.close()
-            self._closed = True
-        self._tmp.unlink(missing_ok=True)
-
-    def __enter__(self) -> V2eH5Writer:
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        if not self._closed:
-            self.abort()
+        return self._publish()

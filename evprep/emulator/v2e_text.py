@@ -8,30 +8,24 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from types import TracebackType
 
 import numpy as np
 
-from evprep.errors import EvprepError, FormatError
+from evprep.atomic import PartialFileWriter
+from evprep.errors import FormatError
 from evprep.events import EventChunk
 
 HEADER = ("#!events.txt", "# This is a text DVS created by evprep (v2e layout)",
           "# Format is time (float s), x, y, polarity (0=off, 1=on) as specified by the RPG events.txt format")
 
 
-class V2eTextWriter:
+class V2eTextWriter(PartialFileWriter):
     def __init__(self, path: str | os.PathLike[str], *, t_origin_us: int, overwrite: bool = False) -> None:
-        self.path = Path(path)
-        if self.path.exists() and not overwrite:
-            raise EvprepError("output exists (use --overwrite to replace it)", path=self.path)
-        if not self.path.parent.is_dir():
-            raise EvprepError("output folder does not exist", path=self.path.parent)
+        partial = self._start(Path(path), overwrite)
         self.t_origin_us = int(t_origin_us)
-        self._tmp = self.path.with_name(self.path.name + ".partial")
-        self._fh = self._tmp.open("w", encoding="ascii", newline="\n")
+        self._fh = partial.open("w", encoding="ascii", newline="\n")
         self._fh.write("\n".join(HEADER) + "\n")
         self.n_events = 0
-        self._closed = False
 
     def add_events(self, chunk: EventChunk) -> None:
         if not len(chunk):
@@ -43,25 +37,11 @@ class V2eTextWriter:
         self._fh.write("\n".join(lines) + "\n")
         self.n_events += len(chunk)
 
-    def commit(self) -> Path:
+    def _close_handle(self) -> None:
         self._fh.close()
-        self._closed = True
-        os.replace(self._tmp, self.path)
-        return self.path
 
-    def abort(self) -> None:
-        if not self._closed:
-            self._fh.close()
-            self._closed = True
-        self._tmp.unlink(missing_ok=True)
-
-    def __enter__(self) -> V2eTextWriter:
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        if not self._closed:
-            self.abort()
+    def commit(self) -> Path:
+        return self._publish()
 
 
 def read_v2e_text(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
