@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
+from pathlib import Path
 from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
+from evprep.errors import FormatError, SourceError
 from evprep.events import EventChunk
 from evprep.geo import PoseTrack
 
@@ -44,3 +46,24 @@ class Source(Protocol):
     def counts(self) -> dict[str, int]:
         """Skipped or repaired items, by reason (complete after events(), poses() and frames() ran)."""
         ...
+
+
+#: File kinds recognised by their first bytes.
+MAGIC_BYTES = {"bag": b"#ROSBAG", "hdf5": b"\x89HDF\r\n\x1a\n", "parquet": b"PAR1"}
+
+
+def sniff_format(path: Path, kinds: Sequence[str], description: str, extensions: str) -> str:
+    """Which of ``kinds`` (keys of :data:`MAGIC_BYTES`) a file is, from its first bytes, not its name.
+
+    ``description`` and ``extensions`` word the errors, e.g. "a ROS bag or HDF5 file" and ".bag or .hdf5".
+    """
+    if not path.exists():
+        raise SourceError("no such file", path=path)
+    if path.is_dir():
+        raise SourceError(f"is a folder, expected a {extensions} file", path=path)
+    with path.open("rb") as fh:
+        head = fh.read(16)
+    for kind in kinds:
+        if head.startswith(MAGIC_BYTES[kind]):
+            return kind
+    raise FormatError(f"not {description} (starts with {head[:8]!r})", path=path)

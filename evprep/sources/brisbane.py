@@ -26,7 +26,7 @@ import numpy as np
 from evprep.errors import FormatError, SourceError
 from evprep.events import EventChunk
 from evprep.geo import PoseTrack, sort_unique_times, track_from_wgs84
-from evprep.sources.base import Frame
+from evprep.sources.base import Frame, sniff_format
 from evprep.sources.rosbag import (
     EventArrayStream,
     check_topic_type,
@@ -58,17 +58,7 @@ IGNORED_SENTENCES = frozenset({"GSV", "VTG", "GSA"})
 
 def sniff_events(path: Path) -> str:
     """'parquet' or 'bag' from the first bytes."""
-    if not path.exists():
-        raise SourceError("no such file", path=path)
-    if path.is_dir():
-        raise SourceError("is a folder, expected a .parquet or .bag file", path=path)
-    with path.open("rb") as fh:
-        head = fh.read(8)
-    if head.startswith(b"PAR1"):
-        return "parquet"
-    if head.startswith(b"#ROSBAG"):
-        return "bag"
-    raise FormatError(f"not a parquet file or a ROS bag (starts with {head!r})", path=path)
+    return sniff_format(path, ("parquet", "bag"), "a parquet file or a ROS bag", ".parquet or .bag")
 
 
 def detect_traverse(*paths: Path) -> str | None:

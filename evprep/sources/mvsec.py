@@ -22,7 +22,7 @@ import numpy as np
 from evprep.errors import FormatError, SourceError
 from evprep.events import EventChunk
 from evprep.geo import PoseTrack, sort_unique_times, track_from_local, track_from_wgs84
-from evprep.sources.base import Frame
+from evprep.sources.base import Frame, sniff_format
 from evprep.sources.rosbag import (
     EventArrayStream,
     available_topics,
@@ -54,17 +54,7 @@ class MvsecTopics:
 
 def sniff(path: Path) -> str:
     """'bag' or 'hdf5' from the file's first bytes; a clear error for anything else."""
-    if not path.exists():
-        raise SourceError("no such file", path=path)
-    if path.is_dir():
-        raise SourceError("is a folder, expected a .bag or .hdf5 file", path=path)
-    with path.open("rb") as fh:
-        head = fh.read(13)
-    if head.startswith(b"#ROSBAG"):
-        return "bag"
-    if head.startswith(b"\x89HDF\r\n\x1a\n"):
-        return "hdf5"
-    raise FormatError(f"not a ROS bag or HDF5 file (starts with {head[:8]!r})", path=path)
+    return sniff_format(path, ("bag", "hdf5"), "a ROS bag or HDF5 file", ".bag or .hdf5")
 
 
 def open_mvsec(
