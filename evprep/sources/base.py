@@ -6,6 +6,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple, Protocol, runtime_checkable
 
+import h5py
 import numpy as np
 
 from evprep.errors import FormatError, SourceError
@@ -67,3 +68,15 @@ def sniff_format(path: Path, kinds: Sequence[str], description: str, extensions:
         if head.startswith(MAGIC_BYTES[kind]):
             return kind
     raise FormatError(f"not {description} (starts with {head[:8]!r})", path=path)
+
+
+def open_h5(path: Path, expected: str = "an HDF5 file") -> h5py.File:
+    """Open an HDF5 file read-only with one-line errors for missing, folder and unreadable paths."""
+    if not path.exists():
+        raise SourceError("no such file", path=path)
+    if path.is_dir():
+        raise SourceError(f"is a folder, expected {expected}", path=path)
+    try:
+        return h5py.File(path, "r")
+    except OSError as err:
+        raise FormatError("not a readable HDF5 file (damaged or truncated)", path=path) from err

@@ -29,13 +29,9 @@ from evprep.geo import PoseTrack, sort_unique_times, track_from_wgs84
 from evprep.sources.base import Frame, sniff_format
 from evprep.sources.rosbag import (
     EventArrayStream,
-    check_topic_type,
-    deserialize,
+    image_frames,
     open_bag,
-    stamp_us,
-    topic_connections,
 )
-from evprep.sources.rosmsgs import IMAGE
 
 SENSOR_SIZE = (346, 260)  # DAVIS346 colour
 EVENTS_TOPIC = "/dvs/events"
@@ -307,23 +303,7 @@ class BrisbaneSource:
         """APS frames of the bag's ``/dvs/image_raw`` (parquet files carry none)."""
         if self._bag is None:
             return
-        from evprep.sources.rosbag import image_to_grey
-
-        conns = topic_connections(self._bag, self.image_topic)
-        if not conns:
-            self._counts["frames_topic_missing"] = 1
-            return
-        check_topic_type(conns, self.events_path, self.image_topic, IMAGE)
-        width, height = SENSOR_SIZE
-        skipped = 0
-        for _conn, t_ns, raw in self._bag.messages(connections=conns):
-            msg = deserialize(raw, IMAGE)
-            image = image_to_grey(msg)
-            if image is None or image.shape != (height, width):
-                skipped += 1
-                continue
-            yield Frame(stamp_us(msg.header, t_ns), image)
-        self._counts["frames_skipped"] = skipped
+        yield from image_frames(self._bag, self.events_path, self.image_topic, SENSOR_SIZE, self._counts)
 
     # -- provenance ---------------------------------------------------------------------------------
     def counts(self) -> dict[str, int]:

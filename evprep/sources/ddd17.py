@@ -37,7 +37,7 @@ from tqdm import tqdm
 from evprep.errors import FormatError, SourceError
 from evprep.events import EventChunk
 from evprep.geo import PoseTrack, sort_unique_times, track_from_wgs84
-from evprep.sources.base import Frame
+from evprep.sources.base import Frame, open_h5
 from evprep.sources.h5vlen import DirectRows, H5pyRows
 
 SENSOR_SIZE = (346, 260)  # DAVIS346B (width, height) in every DDD17/DDD20 file
@@ -82,17 +82,6 @@ class ClockEpoch:
     def as_dict(self) -> dict[str, Any]:
         return {"first_row": self.first_row, "offset_us": self.offset_us, "spread_us": self.spread_us,
                 "packets": self.packets}
-
-
-def _open_h5(path: Path) -> h5py.File:
-    if not path.exists():
-        raise SourceError("no such file", path=path)
-    if path.is_dir():
-        raise SourceError("is a folder, expected a DDD17/DDD20 rec<time>.hdf5 file", path=path)
-    try:
-        return h5py.File(path, "r")
-    except OSError as err:
-        raise FormatError("not a readable HDF5 file (damaged or truncated)", path=path) from err
 
 
 def _groups(h5: h5py.File) -> str:
@@ -182,7 +171,7 @@ class Ddd17Source:
         self.clock_samples = clock_samples
         self.gps_pair_us = gps_pair_us
         self.rotate180 = rotate180
-        self._h5 = _open_h5(self.path)
+        self._h5 = open_h5(self.path, "a DDD17/DDD20 rec<time>.hdf5 file")
         try:
             self._check_layout()
         except Exception:

@@ -27,23 +27,12 @@ import numpy as np
 from evprep.errors import FormatError, SourceError
 from evprep.events import EventChunk
 from evprep.geo import PoseTrack, sort_unique_times, track_from_local, track_from_wgs84
-from evprep.sources.base import Frame
+from evprep.sources.base import Frame, open_h5
 
 DSEC_SENSOR_SIZE = (640, 480)
 V2E_SENSOR_SIZE = (346, 260)
 DSEC_FIELDS = ("x", "y", "t", "p")
 POSE_COLUMNS = (("timestamp_us", "latitude", "longitude"), ("timestamp_us", "easting", "northing"))
-
-
-def _open(path: Path) -> h5py.File:
-    if not path.exists():
-        raise SourceError("no such file", path=path)
-    if path.is_dir():
-        raise SourceError("is a folder, expected an event .h5 file", path=path)
-    try:
-        return h5py.File(path, "r")
-    except OSError as err:
-        raise FormatError("not a readable HDF5 file (damaged or truncated)", path=path) from err
 
 
 def describe_contents(h5: h5py.File, limit: int = 10) -> str:
@@ -142,7 +131,7 @@ class H5EventsSource:
     ) -> None:
         self.path = Path(path)
         self.poses_csv = poses_csv
-        self._h5 = _open(self.path)
+        self._h5 = open_h5(self.path, "an event .h5 file")
         try:
             self.layout = detect_layout(self._h5, self.path)
             self.sensor_size = sensor_size or self._default_sensor_size()

@@ -22,18 +22,18 @@ import numpy as np
 from evprep.errors import FormatError, SourceError
 from evprep.events import EventChunk
 from evprep.geo import PoseTrack, sort_unique_times, track_from_local, track_from_wgs84
-from evprep.sources.base import Frame, sniff_format
+from evprep.sources.base import Frame, open_h5, sniff_format
 from evprep.sources.rosbag import (
     EventArrayStream,
     available_topics,
     check_topic_type,
     deserialize,
-    image_to_grey,
+    image_frames,
     open_bag,
     stamp_us,
     topic_connections,
 )
-from evprep.sources.rosmsgs import IMAGE, NAVSATFIX, POSE_STAMPED
+from evprep.sources.rosmsgs import NAVSATFIX, POSE_STAMPED
 
 SENSOR_SIZE = (346, 260)  # DAVIS 346B (width, height)
 
@@ -177,21 +177,7 @@ class MvsecBagSource:
 
     # -- frames -----------------------------------------------------------------------------------
     def frames(self) -> Iterator[Frame]:
-        conns = topic_connections(self._data, self.topics.image)
-        if not conns:
-            self._counts["frames_topic_missing"] = 1
-            return
-        check_topic_type(conns, self.data_path, self.topics.image, IMAGE)
-        width, height = SENSOR_SIZE
-        skipped = 0
-        for _conn, t_ns, raw in self._data.messages(connections=conns):
-            msg = deserialize(raw, IMAGE)
-            image = image_to_grey(msg)
-            if image is None or image.shape != (height, width):
-                skipped += 1
-                continue
-            yield Frame(stamp_us(msg.header, t_ns), image)
-        self._counts["frames_skipped"] = skipped
+        return image_frames(self._data, self.data_path, self.topics.image, SENSOR_SIZE, self._counts)
 
     # -- provenance -------------------------------------------------------------------------------
     def counts(self) -> dict[str, int]:
@@ -225,7 +211,7 @@ class MvsecHdf5Source:
         self.gt_path = gt
         self.camera = camera
         self._counts: dict[str, int] = {}
-        self._h5 = _open_h5(data)
+        self._h5 = open_h5(data)
         self._events_key = f"davis/{camera}/events"
         if self._events_key not in self._h5:
             found = _list_datasets(self._h5)
@@ -252,7 +238,7 @@ class MvsecHdf5Source:
         if self.gt_path is None:
             raise SourceError("MVSEC HDF5 files carry no GPS; give the matching _gt.hdf5 with --gt",
                               path=self.data_path)
-        with _open_h5(self.gt_path) as gt:
+        with open_h5(self.gt_path) as gt:
             key = "davis/left/pose"
             if key not in gt or f"{key}_ts" not in gt:
                 raise SourceError(
@@ -295,13 +281,6 @@ class MvsecHdf5Source:
 
     def close(self) -> None:
         self._h5.close()
-
-
-def _open_h5(path: Path) -> h5py.File:
-    try:
-        return h5py.File(path, "r")
-    except OSError as err:
-        raise FormatError("not a readable HDF5 file (damaged or truncated)", path=path) from err
 
 
 def _list_datasets(h5: h5py.File, limit: int = 12) -> str:

@@ -235,3 +235,30 @@ def image_to_grey(msg: Any) -> np.ndarray | None:
         rgb = rows[:, : 3 * w].reshape(h, w, 3)
         return cv2.cvtColor(rgb, cv2.COLOR_BGR2GRAY if enc == "bgr8" else cv2.COLOR_RGB2GRAY)
     return None
+
+
+def image_frames(reader: Any, path: Path, topic: str, sensor_size: tuple[int, int],
+                 counts: dict[str, int]) -> Iterator[Any]:
+    """Grey frames of a ``sensor_msgs/Image`` topic as :class:`~evprep.sources.base.Frame` objects.
+
+    A missing topic is not an error (frames are optional): ``frames_topic_missing`` is set instead. Frames
+    of another size or an unreadable encoding are skipped and counted in ``frames_skipped``.
+    """
+    from evprep.sources.base import Frame
+    from evprep.sources.rosmsgs import IMAGE
+
+    conns = topic_connections(reader, topic)
+    if not conns:
+        counts["frames_topic_missing"] = 1
+        return
+    check_topic_type(conns, path, topic, IMAGE)
+    width, height = sensor_size
+    skipped = 0
+    for _conn, t_ns, raw in reader.messages(connections=conns):
+        msg = deserialize(raw, IMAGE)
+        image = image_to_grey(msg)
+        if image is None or image.shape != (height, width):
+            skipped += 1
+            continue
+        yield Frame(stamp_us(msg.header, t_ns), image)
+    counts["frames_skipped"] = skipped
