@@ -89,15 +89,19 @@ def info(file: Path, as_json: bool) -> None:
 
 @main.command()
 @click.option("-o", "--output", "output", required=True, type=click.Path(file_okay=False, path_type=Path),
-              help="Folder to write the sample recordings into.")
-@click.option("--preset", type=click.Choice(["tiny", "quickstart"]), default="quickstart", show_default=True)
-@click.option("--seed", type=int, default=7, show_default=True, help="Seed of the route (the places).")
-def synth(output: Path, preset: str, seed: int) -> None:
-    """Generate the synthetic sample drive as MVSEC data/gt bags."""
-    from evprep.synth.sample import write_sample
+              help="Folder to write the sample into (one subfolder per format).")
+@click.option("--preset", type=click.Choice(["tiny", "small", "quickstart", "full"]), default="quickstart",
+              show_default=True, help="Size of the town and which traversals (docs/quickstart.md).")
+@click.option("--seed", type=int, default=7, show_default=True, help="Seed of the town (the places).")
+@click.option("--formats", default="mvsec", show_default=True, metavar="LIST",
+              help="Comma-separated raw layouts to write: mvsec, ddd17, robotcar, brisbane.")
+@click.option("-j", "--jobs", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Traversals rendered in parallel (one process each).")
+def synth(output: Path, preset: str, seed: int, formats: str, jobs: int) -> None:
+    """Generate the synthetic sample: traversals of one town in several conditions, in raw layouts."""
+    from evprep.synth.sample import parse_formats, write_sample
 
-    for data, gt in write_sample(output, preset=preset, seed=seed):
-        click.echo(f"wrote {data} and {gt.name}")
+    write_sample(output, preset=preset, seed=seed, formats=parse_formats(formats), jobs=jobs, log=click.echo)
 
 
 # -- commands from the other parts of the toolkit ---------------------------------------------------
@@ -112,6 +116,7 @@ from evprep.cli_sources import convert_brisbane; convert.add_command(convert_bri
 from evprep.cli_sources import convert_h5; convert.add_command(convert_h5)  # noqa: E402, E702, I001
 from evprep.cli_emulate import emulate_cmd; main.add_command(emulate_cmd)  # noqa: E402, E702, I001
 from evprep.cli_emulate import convert_robotcar; convert.add_command(convert_robotcar)  # noqa: E402, E702, I001
+from evprep.cli_export import export_cmd; main.add_command(export_cmd)  # noqa: E402, E702, I001
 # (END command registrations)
 
 

@@ -157,5 +157,48 @@ def embed(run: Path, shards: Path, output: Path, split: str, batch_size: int | N
                f"({split} split{'s' if split == 'all' else ''}) from {ckpt}")
 
 
+@main.command("init")
+@click.argument("shards", type=click.Path(path_type=Path))
+@click.option("--out", "run_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Folder for init.pt (and config.toml).")
+@click.option("--config", "config_file", type=click.Path(dir_okay=False, path_type=Path),
+              help="TOML configuration, the same as for evvpr train.")
+@click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE",
+              help="Override one configuration value (repeatable).")
+@device_option
+@quiet_option
+def init_cmd(shards: Path, run_dir: Path, config_file: Path | None, overrides: tuple[str, ...], device: str,
+             quiet: bool) -> None:
+    """Write RUN/init.pt: the network as `evvpr train` starts it (the untrained baseline for `evvpr eval`)."""
+    import torch
+
+    from evprep.shards import ShardSet
+    from evvpr.checkpoint import save_checkpoint
+    from evvpr.config import load_config, resolve_from_manifest, to_toml
+    from evvpr.train import build_model, init_netvlad, prepare_data
+
+    torch_device = _torch_device(device)
+    shard_set = ShardSet(_shard_dir(shards))
+    config = resolve_from_manifest(load_config(config_file, overrides), shard_set.thresholds)
+    data = prepare_data(shard_set, config)
+    # The same seeding and order as the start of a training run, so init.pt equals its step-0 weights:
+    # random backbone (or model.weights), NetVLAD initialised by k-means on training database bins.
+    torch.manual_seed(config.train.seed)
+    model = build_model(config, shard_set.sensor_size).to(torch_device)
+    alpha = init_netvlad(model, data, config, torch_device, progress=not quiet)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.toml").write_text(to_toml(config), encoding="utf-8")
+    path = run_dir / "init.pt"
+    save_checkpoint(path, {"config": config.to_dict(), "model": model.state_dict(),
+                           "sensor_size": list(shard_set.sensor_size), "state": {"step": 0}})
+    click.echo(f"{path}: untrained network (NetVLAD by k-means: K = {config.model.clusters}, alpha = {alpha:.2f})")
+
+
+# the baselines and the comparison table live in their own module (evvpr/cli_baselines.py)
+from evvpr.cli_baselines import baseline, compare_cmd  # noqa: E402
+
+main.add_command(baseline)
+main.add_command(compare_cmd)
+
 if __name__ == "__main__":
     main()

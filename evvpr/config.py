@@ -219,6 +219,7 @@ def load_config(path: Path | None = None, overrides: tuple[str, ...] | list[str]
             raise ConfigError("no such configuration file", path=path) from None
         except tomllib.TOMLDecodeError as err:
             raise ConfigError(f"not valid TOML: {err}", path=path) from None
+        data.pop("split", None)  # `evprep split`'s table: one pipeline file can hold both (docs/split.md)
         config = apply_values(config, data, origin=str(path))
     nested: dict[str, dict[str, Any]] = {}
     for text in overrides:

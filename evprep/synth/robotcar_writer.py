@@ -64,24 +64,26 @@ class Fixes:
     status: Sequence[str] | None = None  # ins_status per row (default all INS_SOLUTION_GOOD)
 
 
-def write_ins_csv(path: Path, fixes: Fixes, *, header: str = INS_HEADER) -> None:
+def write_ins_csv(path: Path, fixes: Fixes, *, header: str = INS_HEADER, crs: str = OXFORD_CRS,
+                  zone: str = OXFORD_ZONE) -> None:
+    """``crs``/``zone``: the UTM frame of the northing/easting columns (Oxford's 30U unless told)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    e, n = project_wgs84(fixes.lat, fixes.lon, OXFORD_CRS)
+    e, n = project_wgs84(fixes.lat, fixes.lon, crs)
     status = fixes.status or ["INS_SOLUTION_GOOD"] * len(fixes.t)
     rows = [header]
     for i in range(len(fixes.t)):
         rows.append(f"{int(fixes.t[i])},{status[i]},{fixes.lat[i]:.9f},{fixes.lon[i]:.9f},{fixes.alt[i]:.3f},"
-                    f"{n[i]:.4f},{e[i]:.4f},{-fixes.alt[i]:.3f},{OXFORD_ZONE},0.0,0.0,0.0,0.0,0.0,0.0")
+                    f"{n[i]:.4f},{e[i]:.4f},{-fixes.alt[i]:.3f},{zone},0.0,0.0,0.0,0.0,0.0,0.0")
     path.write_text("\n".join(rows) + "\n")
 
 
-def write_gps_csv(path: Path, fixes: Fixes) -> None:
+def write_gps_csv(path: Path, fixes: Fixes, *, crs: str = OXFORD_CRS, zone: str = OXFORD_ZONE) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    e, n = project_wgs84(fixes.lat, fixes.lon, OXFORD_CRS)
+    e, n = project_wgs84(fixes.lat, fixes.lon, crs)
     rows = [GPS_HEADER]
     for i in range(len(fixes.t)):
         rows.append(f"{int(fixes.t[i])},9,{fixes.lat[i]:.9f},{fixes.lon[i]:.9f},{fixes.alt[i]:.3f},0.5,0.5,1.0,"
-                    f"{n[i]:.4f},{e[i]:.4f},{-fixes.alt[i]:.3f},{OXFORD_ZONE}")
+                    f"{n[i]:.4f},{e[i]:.4f},{-fixes.alt[i]:.3f},{zone}")
     path.write_text("\n".join(rows) + "\n")
 
 

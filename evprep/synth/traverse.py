@@ -15,10 +15,18 @@ import numpy as np
 from evprep.emulator import DvsEmulator, DvsParams, default_params
 from evprep.events import EventChunk
 from evprep.geo import unproject_to_wgs84, utm_epsg
-from evprep.synth.world import CONDITIONS, Condition, Town
+from evprep.synth.world import CONDITIONS, CameraModel, Condition, Town
 
 #: Where the town is: West Philadelphia (MVSEC's home), with its UTM 18S frame.
 ORIGIN_LAT, ORIGIN_LON = 39.9530, -75.1960
+ORIGIN_CRS = utm_epsg(ORIGIN_LAT, ORIGIN_LON)  # EPSG:32618
+
+
+#: Colour balance (R, G, B gains) of the colour frames per condition.
+TINTS: dict[str, tuple[float, float, float]] = {
+    "day": (1.0, 1.0, 0.97), "dusk": (1.08, 0.97, 0.88), "night": (1.15, 0.95, 0.7),
+    "fog": (0.97, 1.0, 1.03), "rain": (0.93, 0.98, 1.05),
+}
 
 
 @dataclass(frozen=True)
@@ -28,6 +36,7 @@ class TraversalSpec:
     seed: int = 0
     start_time_us: int = 1_506_117_000_000_000
     start_s_m: float = 0.0
+    start_speed_mps: float = 0.0  # 0: the traversal starts from a standstill
     distance_m: float | None = None  # default: one loop
     cruise_mps: float = 10.0
     stop_probability: float = 0.4  # chance of a stop at each junction (a red light)
@@ -58,7 +67,7 @@ def plan_motion(town: Town, spec: TraversalSpec) -> Motion:
     junctions = junctions[junctions > spec.start_s_m + 5]
     stops = set(np.flatnonzero(rng.random(len(junctions)) < spec.stop_probability).tolist())
     accel, brake, corner_speed = 1.6, 2.4, 5.0
-    s, v, t = spec.start_s_m, 0.0, 0.0
+    s, v, t = spec.start_s_m, spec.start_speed_mps, 0.0
     wait = 0.0
     next_j = 0
     out_s, out_v = [], []
@@ -97,9 +106,19 @@ def plan_motion(town: Town, spec: TraversalSpec) -> Motion:
     return Motion(t_us, np.array(out_s), lateral.astype(np.float64), yaw, speed)
 
 
+#: Contrast thresholds of the sample's DAVIS (ln units). v2e's CLI default is 0.2; 0.3 is closer to a
+#: DAVIS346 at its default biases and gives MVSEC-like rates (a few hundred thousand events per second).
+SAMPLE_THRESHOLD = 0.3
+
+
 def dvs_params_for(cond: Condition, base: DvsParams | None = None) -> DvsParams:
-    """The v2e CLI defaults with the condition's shot-noise rate (noise grows in the dark)."""
-    return replace(base or default_params(), shot_noise_rate_hz=cond.shot_noise_hz)
+    """``base`` (default: v2e's CLI defaults with :data:`SAMPLE_THRESHOLD`) with the condition's shot-noise
+    rate (noise grows in the dark) and photoreceptor cutoff (the bandwidth follows the photocurrent; v2e
+    scales it with DN inside a frame, this scales it with the scene's absolute light, which the DN range of
+    a night rendering does not show)."""
+    if base is None:
+        base = replace(default_params(), pos_thres=SAMPLE_THRESHOLD, neg_thres=SAMPLE_THRESHOLD)
+    return replace(base, shot_noise_rate_hz=cond.shot_noise_hz, cutoff_hz=cond.cutoff_hz)
 
 
 @dataclass
@@ -122,15 +141,24 @@ class Traversal:
         m = self.motion
         return self.town.render(float(m.s[k]), float(m.lateral[k]), float(m.yaw[k]), self.condition, rng)
 
-    def events(self, params: DvsParams | None = None, batch_frames: int = 50) -> Iterator[EventChunk]:
-        """DVS events of the whole traversal, in time-ordered chunks (one per ``batch_frames`` frames)."""
+    def events(self, params: DvsParams | None = None, batch_frames: int = 50,
+               frames_out: list[tuple[int, np.ndarray]] | None = None) -> Iterator[EventChunk]:
+        """DVS events of the whole traversal, in time-ordered chunks (one per ``batch_frames`` frames).
+
+        With ``frames_out`` the intensity frames (as :meth:`aps_frames`, at ``aps_hz``) are taken from the
+        same renderings and appended to it, which saves rendering them a second time.
+        """
         emu = DvsEmulator(dvs_params_for(self.condition, params), self.town.camera.width,
                           self.town.camera.height, seed=self.spec.seed + 1)
         rng = np.random.default_rng(self.spec.seed + 2)
+        aps_rng = np.random.default_rng(self.spec.seed + 3)
+        every = self._aps_every
         pending: list[EventChunk] = []
         for k in range(len(self.motion.t_us)):
-            frame = np.clip(self._render_dn(k, rng), 0, 255)
-            chunk = emu.step(frame, int(self.motion.t_us[k]))
+            img = self._render_dn(k, rng)
+            if frames_out is not None and k % every == 0:
+                frames_out.append((int(self.motion.t_us[k]), self._aps_noise(img, aps_rng)))
+            chunk = emu.step(np.clip(img, 0, 255), int(self.motion.t_us[k]))
             if len(chunk):
                 pending.append(chunk)
             if len(pending) >= batch_frames:
@@ -139,16 +167,38 @@ class Traversal:
         if pending:
             yield EventChunk.concatenate(pending)
 
+    @property
+    def _aps_every(self) -> int:
+        return max(1, round(self.spec.render_hz / self.spec.aps_hz))
+
+    def _aps_noise(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        # Read noise plus signal-dependent shot noise, then 8-bit quantisation: dark frames get grainy.
+        sigma = np.sqrt(self.condition.frame_noise_dn**2 + 0.5 * np.clip(img, 0, None))
+        noisy = img + rng.normal(0, 1, img.shape) * sigma
+        return np.clip(noisy, 0, 255).astype(np.uint8)
+
     def aps_frames(self) -> Iterator[tuple[int, np.ndarray]]:
         """Intensity frames (absolute µs, uint8) at ``aps_hz``, with the condition's sensor noise."""
-        every = max(1, round(self.spec.render_hz / self.spec.aps_hz))
         rng = np.random.default_rng(self.spec.seed + 3)
-        for k in range(0, len(self.motion.t_us), every):
-            img = self._render_dn(k, rng)
-            # Read noise plus signal-dependent shot noise, then 8-bit quantisation: dark frames get grainy.
+        for k in range(0, len(self.motion.t_us), self._aps_every):
+            yield int(self.motion.t_us[k]), self._aps_noise(self._render_dn(k, rng), rng)
+
+    def colour_frames(self, camera: CameraModel, hz: float) -> Iterator[tuple[int, np.ndarray]]:
+        """RGB uint8 frames from another camera (RobotCar's Bumblebee) at ``hz``, with the condition's noise.
+
+        The world is grey; a per-condition tint (warm sodium lamps at night, blue-grey rain) and per-channel
+        noise make three distinct channels, so a demosaicing converter has real work to do.
+        """
+        every = max(1, round(self.spec.render_hz / hz))
+        rng = np.random.default_rng(self.spec.seed + 5)
+        tint = np.array(TINTS.get(self.spec.condition, (1.0, 1.0, 1.0)), np.float32)
+        m = self.motion
+        for k in range(0, len(m.t_us), every):
+            img = self.town.render(float(m.s[k]), float(m.lateral[k]), float(m.yaw[k]), self.condition, rng,
+                                   camera=camera)
             sigma = np.sqrt(self.condition.frame_noise_dn**2 + 0.5 * np.clip(img, 0, None))
-            noisy = img + rng.normal(0, 1, img.shape) * sigma
-            yield int(self.motion.t_us[k]), np.clip(noisy, 0, 255).astype(np.uint8)
+            rgb = img[:, :, None] * tint + rng.normal(0, 1, (*img.shape, 3)).astype(np.float32) * sigma[:, :, None]
+            yield int(m.t_us[k]), np.clip(rgb, 0, 255).astype(np.uint8)
 
     def local_positions(self, t_us: np.ndarray) -> np.ndarray:
         """(N, 2) local east/north metres of the vehicle at the given times (lateral offset included)."""
@@ -180,6 +230,5 @@ def local_to_wgs84(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Local metres (east, north) from the town origin → WGS84 degrees, through the origin's UTM zone."""
     from evprep.geo import project_wgs84
 
-    crs = utm_epsg(ORIGIN_LAT, ORIGIN_LON)
-    e0, n0 = project_wgs84(np.array([ORIGIN_LAT]), np.array([ORIGIN_LON]), crs)
-    return unproject_to_wgs84(e0[0] + xy[:, 0], n0[0] + xy[:, 1], crs)
+    e0, n0 = project_wgs84(np.array([ORIGIN_LAT]), np.array([ORIGIN_LON]), ORIGIN_CRS)
+    return unproject_to_wgs84(e0[0] + xy[:, 0], n0[0] + xy[:, 1], ORIGIN_CRS)

@@ -31,7 +31,8 @@ WIDTH, HEIGHT = 346, 260
 TEX_M = 0.1  # facade and road texture resolution (m per texel)
 FACADE_H_M = 16.0  # texture height of the facades
 SKY_ALBEDO = -1.0  # marker in the facade texture for "above the roof line"
-MIP_LEVELS = 6  # texture pyramid: a texel stays about one pixel wide out to ~400 m
+MIP_LEVELS = 6
+LAMP_SPACING_M, LAMP_HEIGHT_M = 25.0, 6.0  # texture pyramid: a texel stays about one pixel wide out to ~400 m
 
 
 # ------------------------------------------------------------------------------------------------
@@ -238,11 +239,12 @@ def road_texture(length_m: float, half_width: float, rng: np.random.Generator, j
     lat = int(2 * half_width / TEX_M)
     cols = int(length_m / TEX_M) + 1
     y = half_width - (np.arange(lat) + 0.5) * TEX_M  # lateral coordinate of each row (left positive)
-    tex = (0.32 + rng.normal(0, 0.035, (lat, cols))).astype(np.float32)
+    # Asphalt is nearly uniform at 10 cm: a weak grain, so the road does not drown the facades in events.
+    tex = (0.32 + rng.normal(0, 0.012, (lat, cols))).astype(np.float32)
     s = np.arange(cols) * TEX_M
     kerb = half_width - 2.5
     sidewalk = np.abs(y) > kerb
-    tex[sidewalk] = 0.55 + rng.normal(0, 0.03, (int(sidewalk.sum()), cols))
+    tex[sidewalk] = 0.55 + rng.normal(0, 0.02, (int(sidewalk.sum()), cols))
     tex[(np.abs(y) > kerb - 0.15) & (np.abs(y) <= kerb)] = 0.75  # kerb stones
     edge = (np.abs(np.abs(y) - (kerb - 0.4)) < 0.08)
     tex[edge] = 0.85
@@ -278,17 +280,24 @@ class Condition:
     frame_noise_dn: float = 1.5  # APS read noise
     streaks: float = 0.0  # rain streak density in frames
     shot_noise_hz: float = 0.001  # DVS shot noise (grows in the dark)
+    cutoff_hz: float = 300.0  # DVS photoreceptor bandwidth at full scale (falls with the scene's light)
+    lit_above: float = 0.0  # windows with a lower emission (0.4–1) are dark
 
 
 CONDITIONS: dict[str, Condition] = {
     "day": Condition("day", ambient=1.0),
     "dusk": Condition("dusk", ambient=0.35, contrast=0.8, sky=0.55, lamps=0.15, headlights=0.1, frame_noise_dn=3.0,
-                      shot_noise_hz=0.5),
-    "night": Condition("night", ambient=0.02, contrast=0.9, sky=0.03, lamps=0.45, headlights=0.3,
-                       frame_noise_dn=6.0, shot_noise_hz=2.0),
-    "fog": Condition("fog", ambient=0.8, contrast=0.7, sky=0.8, fog_m=45.0, frame_noise_dn=2.0, shot_noise_hz=0.05),
+                      shot_noise_hz=0.5, cutoff_hz=200.0),
+    # Night: unlit surfaces stay below ~3 DN, where v2e's lin-log response is flat, so the events come from
+    # lamp pools, lit windows, signs and the headlight cone; shot noise and a narrower photoreceptor
+    # bandwidth (DAVIS pixels are slow in the dark) add noise and smear edges. The headlight-lit road and
+    # lit windows on black walls are high-contrast edges, so night still gives about as many events as day
+    # (MVSEC's night sequences have about 4× fewer per second: see docs/quickstart.md).
+    "night": Condition("night", ambient=0.004, contrast=0.9, sky=0.03, lamps=0.08, headlights=0.15,
+                       frame_noise_dn=6.0, shot_noise_hz=1.0, cutoff_hz=60.0, lit_above=0.75),
+    "fog": Condition("fog", ambient=0.8, contrast=0.75, sky=0.8, fog_m=80.0, frame_noise_dn=2.0, shot_noise_hz=0.05),
     "rain": Condition("rain", ambient=0.55, contrast=0.65, sky=0.5, headlights=0.1, fog_m=120.0, frame_noise_dn=3.0,
-                      streaks=0.002, shot_noise_hz=0.2),
+                      streaks=0.002, shot_noise_hz=0.2, cutoff_hz=250.0),
 }
 
 
@@ -332,22 +341,25 @@ class Town:
         length = self.route.length + 250.0  # the far end of the corridor looks past the loop's seam
         left, left_emit = facade_texture(length, rng, self.route.junction_s)
         right, right_emit = facade_texture(length, rng, self.route.junction_s)
-        self._facades = [(_mips(left, MIP_LEVELS), _mips(left_emit, MIP_LEVELS)),
-                         (_mips(right, MIP_LEVELS), _mips(right_emit, MIP_LEVELS))]
-        self._road = _mips(road_texture(length, self.half_width, rng, self.route.junction_s), MIP_LEVELS)
-        # Pixel footprint at 1 m distance (m): texture level L is used where footprint·distance ≈ TEX_M·2^L.
-        self._footprint = 1.0 / ((self.camera.width / 2) / np.tan(np.radians(self.camera.hfov_deg) / 2))
+        self._facade_albedo = Atlas(_mips(left, MIP_LEVELS) + _mips(right, MIP_LEVELS))
+        self._facade_emission = Atlas(_mips(left_emit, MIP_LEVELS) + _mips(right_emit, MIP_LEVELS))
+        self._road = Atlas(_mips(road_texture(length, self.half_width, rng, self.route.junction_s), MIP_LEVELS))
 
     # -- rendering ------------------------------------------------------------------------------------
     def render(self, s: float, lateral: float, yaw: float, cond: Condition, rng: np.random.Generator | None = None,
-               lamp_phase: float = 0.0) -> np.ndarray:
-        """Linear intensity image in DN (float32, (H, W), not clipped) at arc length ``s``."""
-        d = self.camera.rays
+               lamp_phase: float = 0.0, camera: CameraModel | None = None) -> np.ndarray:
+        """Linear intensity image in DN (float32, (H, W), not clipped) at arc length ``s``.
+
+        ``camera`` replaces the town's DAVIS camera (e.g. RobotCar's Bumblebee: other size and field of view).
+        """
+        cam = camera or self.camera
+        d = cam.rays
+        footprint_1m = 1.0 / ((cam.width / 2) / np.tan(np.radians(cam.hfov_deg) / 2))
         cy, sy = np.cos(yaw), np.sin(yaw)
         fwd = cy * d[0] - sy * d[1]
         left = sy * d[0] + cy * d[1]
         up = d[2]
-        h = self.camera.height_m
+        h = cam.height_m
         big = np.float32(1e9)
         with np.errstate(divide="ignore", invalid="ignore"):
             t_left = np.where(left > 1e-6, (self.half_width - lateral) / left, big)
@@ -363,28 +375,25 @@ class Town:
         albedo = np.full(d.shape[1], np.nan, np.float32)
         emission = np.zeros(d.shape[1], np.float32)
         dist = np.where(ground, t_ground, t_wall)
-        footprint = dist * self._footprint / TEX_M
+        footprint = dist * footprint_1m / TEX_M
         level = np.clip(np.floor(np.log2(np.maximum(footprint, 1.0))), 0, MIP_LEVELS - 1).astype(np.int8)
-        for side, side_mask in ((0, wall & on_left), (1, wall & ~on_left)):
-            mips, emips = self._facades[side]
-            for lv in range(MIP_LEVELS):
-                m = side_mask & (level == lv)
-                if not m.any():
-                    continue
-                scale = TEX_M * 2**lv
-                col = along_wall[m] / scale
-                row = (FACADE_H_M - z_wall[m]) / scale
-                albedo[m] = _bilinear(mips[lv], row, col)
-                emission[m] = _bilinear(emips[lv], row, col)
-        for lv in range(MIP_LEVELS):
-            m = ground & (level == lv)
-            if not m.any():
-                continue
-            scale = TEX_M * 2**lv
-            y_hit = lateral + t_ground[m] * left[m]
-            row = (self.half_width - y_hit) / scale
-            col = (s + t_ground[m] * fwd[m]) / scale
-            albedo[m] = _bilinear(self._road[lv], row, col)
+        # One gather per surface: the pyramids of both facades are one atlas, levels 0–5 left, 6–11 right.
+        idx = np.flatnonzero(wall)
+        if len(idx):
+            lv = level[idx].astype(np.int64) + np.where(on_left[idx], 0, MIP_LEVELS)
+            inv_scale = 1.0 / (TEX_M * 2.0 ** level[idx])
+            col = along_wall[idx] * inv_scale
+            row = (FACADE_H_M - z_wall[idx]) * inv_scale
+            albedo[idx] = self._facade_albedo.sample(lv, row, col)
+            if cond.lamps > 0:  # emission (lit windows, lamps, signs) only shows where there is lamp light
+                emission[idx] = self._facade_emission.sample(lv, row, col)
+        idx = np.flatnonzero(ground)
+        if len(idx):
+            lv = level[idx].astype(np.int64)
+            inv_scale = 1.0 / (TEX_M * 2.0 ** level[idx])
+            y_hit = lateral + t_ground[idx] * left[idx]
+            albedo[idx] = self._road.sample(lv, (self.half_width - y_hit) * inv_scale,
+                                            (s + t_ground[idx] * fwd[idx]) * inv_scale)
         surface = ~np.isnan(albedo) & (albedo != SKY_ALBEDO) & (albedo >= 0)
         a = albedo[surface]
         a = 0.5 + (a - 0.5) * cond.contrast
@@ -394,39 +403,53 @@ class Town:
             ahead = np.clip(fwd[surface], 0, 1) ** 8
             light += cond.headlights * ahead * np.clip(6.0 / np.maximum(dist[surface], 1.0), 0, 1.0) ** 2
         if cond.lamps > 0:
-            # Pools of light from the street lamps every 25 m along the route.
+            # Pools of light under the street lamps (every LAMP_SPACING_M, LAMP_HEIGHT_M high): the
+            # illuminance of a point source on the ground, h³ / (d² + h²)^1.5, from the nearest lamp.
             along = np.where(ground[surface], s + t_ground[surface] * fwd[surface], along_wall[surface])
-            phase = np.cos(2 * np.pi * (along + lamp_phase) / 25.0)
-            light += cond.lamps * np.clip(phase, 0, 1) ** 6
+            d = np.abs(np.mod(along + lamp_phase + LAMP_SPACING_M / 2, LAMP_SPACING_M) - LAMP_SPACING_M / 2)
+            light += cond.lamps * (1.0 + (d / LAMP_HEIGHT_M) ** 2) ** -1.5
         val = a * light * 255.0
         if cond.lamps > 0:
-            val += emission[surface] * cond.lamps * 255.0 * 1.5
+            # Late at night only the brighter-lit windows are still on (the emission map is fixed per town).
+            em = emission[surface]
+            val += np.where(em >= cond.lit_above, em, 0.0) * cond.lamps * 255.0 * 1.5
         out[surface] = val
         if cond.fog_m > 0:
             fog_level = 255.0 * cond.sky * max(cond.ambient, 0.02)
             k = np.exp(-dist / cond.fog_m).astype(np.float32)
             k[dist >= 400] = 0.0
             out = out * k + fog_level * (1 - k)
-        img = out.reshape(self.camera.height, self.camera.width)
+        img = out.reshape(cam.height, cam.width)
         if cond.streaks > 0 and rng is not None:
             img = _rain_streaks(img, cond.streaks, rng)
         return img
 
 
-def _bilinear(tex: np.ndarray, row: np.ndarray, col: np.ndarray) -> np.ndarray:
-    rows, cols = tex.shape
-    r = np.clip(row - 0.5, 0, rows - 1.001)
-    c = np.clip(col - 0.5, 0, cols - 1.001)
-    r0, c0 = r.astype(np.int64), c.astype(np.int64)
-    wr, wc = (r - r0).astype(np.float32), (c - c0).astype(np.float32)
-    t00, t01 = tex[r0, c0], tex[r0, c0 + 1]
-    t10, t11 = tex[r0 + 1, c0], tex[r0 + 1, c0 + 1]
-    top = t00 + (t01 - t00) * wc
-    bot = t10 + (t11 - t10) * wc
-    val = top + (bot - top) * wr
-    # Sky texels are a marker, not a colour: any sky corner makes the sample sky (no blending into -1).
-    sky = (t00 == SKY_ALBEDO) | (t01 == SKY_ALBEDO) | (t10 == SKY_ALBEDO) | (t11 == SKY_ALBEDO)
-    return np.where(sky, SKY_ALBEDO, val)
+class Atlas:
+    """Several textures (the levels of mip pyramids) in one flat array, sampled bilinearly in one gather."""
+
+    def __init__(self, textures: list[np.ndarray]) -> None:
+        self.rows = np.array([t.shape[0] for t in textures], np.int64)
+        self.cols = np.array([t.shape[1] for t in textures], np.int64)
+        self.offsets = np.concatenate([[0], np.cumsum(self.rows * self.cols)[:-1]]).astype(np.int64)
+        # one spare texel so the +1 neighbours of the last texel stay inside the array
+        self.flat = np.concatenate([t.ravel() for t in textures] + [np.zeros(1, np.float32)]).astype(np.float32)
+
+    def sample(self, tex: np.ndarray, row: np.ndarray, col: np.ndarray) -> np.ndarray:
+        """Bilinear sample of texture ``tex[i]`` at (row, col) in its texels; sky wherever a corner is sky."""
+        rows, cols = self.rows[tex], self.cols[tex]
+        r = np.clip(row - 0.5, 0, rows - 1.001)
+        c = np.clip(col - 0.5, 0, cols - 1.001)
+        r0, c0 = r.astype(np.int64), c.astype(np.int64)
+        wr, wc = (r - r0).astype(np.float32), (c - c0).astype(np.float32)
+        base = self.offsets[tex] + r0 * cols + c0
+        t00, t01 = self.flat[base], self.flat[base + 1]
+        t10, t11 = self.flat[base + cols], self.flat[base + cols + 1]
+        top = t00 + (t01 - t00) * wc
+        bot = t10 + (t11 - t10) * wc
+        val = top + (bot - top) * wr
+        sky = (t00 == SKY_ALBEDO) | (t01 == SKY_ALBEDO) | (t10 == SKY_ALBEDO) | (t11 == SKY_ALBEDO)
+        return np.where(sky, SKY_ALBEDO, val)
 
 
 def _rain_streaks(img: np.ndarray, density: float, rng: np.random.Generator) -> np.ndarray:

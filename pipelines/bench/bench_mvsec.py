@@ -26,12 +26,13 @@ from evprep.geo import track_from_local
 from evprep.recording import CODECS, RecordingWriter
 from evprep.sources.rosbag import EventArrayStream, open_bag
 from evprep.sources.rosmsgs import EVENT_ARRAY
-from evprep.synth.drive import DriveConfig, generate_drive
 from evprep.synth.mvsec_writer import (
     GpsFixes,
     write_mvsec_data_bag,
     write_mvsec_gt_bag,
 )
+from evprep.synth.traverse import Traversal, TraversalSpec
+from evprep.synth.world import Town
 
 T0 = 1_506_117_000_000_000
 
@@ -139,9 +140,9 @@ def main() -> None:
         print(f"{label:>11}: ours {r['ours_ev_s'] / 1e6:6.1f} M ev/s   rosbags deserialize_ros1 "
               f"{r['generic_ev_s'] / 1e6:6.3f} M ev/s   ratio {r['ratio']:6.0f}x")
 
-    print("== compression (synthetic drive, 6 s) ==")
-    drive = generate_drive(DriveConfig(duration_s=6.0))
-    for row in (rows := bench_codecs(folder, drive.events)):
+    print("== compression (events of a 40 m day drive through the synthetic town) ==")
+    drive = Traversal(Town(seed=7, approx_length_m=300), TraversalSpec("bench", "day", seed=1, distance_m=40))
+    for row in (rows := bench_codecs(folder, list(drive.events()))):
         print(f"{row['codec']:>11}: write {row['write_ev_s'] / 1e6:6.1f} M ev/s   {row['bytes_per_event']:.2f} B/event")
     results["codecs"] = rows
 

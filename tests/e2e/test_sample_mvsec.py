@@ -1,4 +1,4 @@
-"""End to end on the built-in sample: synth → convert mvsec → info (the quickstart's chain)."""
+"""End to end on the tiny built-in sample: synth → convert mvsec → info."""
 
 import pytest
 from click.testing import CliRunner
@@ -12,21 +12,24 @@ def test_tiny_sample_converts_and_summarises(tmp_path):
     runner = CliRunner()
     res = runner.invoke(main, ["synth", "-o", str(tmp_path), "--preset", "tiny"])
     assert res.exit_code == 0, res.output
-    assert res.output.splitlines() == [f"wrote {tmp_path / 'day1_data.bag'} and day1_gt.bag"]
+    (line,) = res.output.splitlines()
+    assert line.startswith(f"wrote {tmp_path / 'mvsec' / 'day1_data.bag'} and day1_gt.bag (day1: ")
+    assert line.endswith(" s)")
     out = tmp_path / "day1.h5"
-    res = runner.invoke(main, ["convert", "mvsec", str(tmp_path / "day1_data.bag"), "--gt",
-                               str(tmp_path / "day1_gt.bag"), "-o", str(out), "--quiet"])
+    bags = tmp_path / "mvsec"
+    res = runner.invoke(main, ["convert", "mvsec", str(bags / "day1_data.bag"), "--gt", str(bags / "day1_gt.bag"),
+                               "-o", str(out), "--quiet"])
     assert res.exit_code == 0, res.output
     with Recording(out) as rec:
-        assert rec.n_events > 100_000  # a moving facade makes plenty of events
-        assert rec.crs == "EPSG:32618"  # West Philadelphia, UTM 18S
-        assert 10 < rec.n_frames < 60
+        assert rec.n_events > 300_000  # a street passing by at 10 m/s makes plenty of events
+        assert rec.crs == "EPSG:32618"  # West Philadelphia, UTM 18N
         t0, t1 = rec.time_range()
-        assert 1.9 < (t1 - t0) / 1e6 <= 2.0
+        assert 1.8 < (t1 - t0) / 1e6 < 2.8  # 20 m at about 10 m/s
+        assert rec.n_frames == pytest.approx((t1 - t0) / 1e6 * 20, abs=2)  # DAVIS frames at 20 Hz
         track = rec.poses()
-        # the car drives along the route: tens of metres in two seconds, not GPS noise around a point
+        # the car drives along the route: 1 Hz GPS fixes metres apart, not noise around a point
         from evprep.geo import path_length
 
-        assert path_length(track) > 5
+        assert path_length(track) > 8
     res = runner.invoke(main, ["info", str(out)])
     assert res.exit_code == 0 and "  skipped     nothing" in res.output

@@ -67,3 +67,32 @@ def test_events_and_frames_of_a_short_traversal(town):
     frames = list(tr.aps_frames())
     assert len(frames) == pytest.approx(tr.duration_s * 20, abs=2)
     assert frames[0][1].dtype == np.uint8 and frames[0][1].shape == (260, 346)
+
+
+@pytest.mark.slow
+def test_one_pass_gives_the_aps_frames_and_night_is_darker_and_noisier(town):
+    day = Traversal(town, TraversalSpec("d", seed=2, start_s_m=60, distance_m=8, start_speed_mps=8, render_hz=100))
+    frames: list = []
+    day_events = np.concatenate([c.y for c in day.events(frames_out=frames)])
+    separate = list(day.aps_frames())
+    assert [t for t, _ in frames] == [t for t, _ in separate]
+    assert all(np.array_equal(a, b) for (_, a), (_, b) in zip(frames, separate, strict=True))
+    night = Traversal(town, TraversalSpec("n", condition="night", seed=2, start_s_m=60, distance_m=8,
+                                          start_speed_mps=8, render_hz=100))
+    night_frames: list = []
+    night_events = np.concatenate([c.y for c in night.events(frames_out=night_frames)])
+    day_img = np.stack([f for _, f in frames]).astype(float)
+    night_img = np.stack([f for _, f in night_frames]).astype(float)
+    assert night_img.mean() < 0.15 * day_img.mean()
+    # grain: frame-to-frame change of a dark frame is mostly sensor noise, relative to its brightness
+    grain = lambda img: np.abs(np.diff(img, axis=0)).mean() / img.mean()  # noqa: E731
+    assert grain(night_img) > 3 * grain(day_img)
+    # the night's shot noise (1 Hz per pixel, 1000× the day's) shows up everywhere, even in the dark sky
+    from evprep.synth.traverse import dvs_params_for
+
+    rate = dvs_params_for(CONDITIONS["night"]).shot_noise_rate_hz
+    assert rate >= 1000 * dvs_params_for(CONDITIONS["day"]).shot_noise_rate_hz
+    sky_rows = 20
+    expected_noise = rate * sky_rows * town.camera.width * night.duration_s
+    assert (night_events < sky_rows).sum() > 0.5 * expected_noise
+    assert len(day_events) > 0

@@ -1,0 +1,85 @@
+"""SeqSLAM on a shard directory: the same split, queries, database, φ and Recall@N as ``evvpr eval``.
+
+Inputs are the intensity frames stored in the shards (``frames``, the paper's SeqSLAM baseline) or event
+count images computed with evprep's numpy event frame (``events``)."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from evprep.atomic import write_text_atomic
+from evprep.errors import ConfigError, ShardError
+from evprep.export import count_image
+from evprep.shards import ShardSet
+from evvpr.baselines.seqslam import SeqSLAMConfig, seqslam_rank
+from evvpr.evaluate import RecallTable, ranked_recall_table, split_rows
+
+
+def bin_images(shards: ShardSet, rows: np.ndarray, source: str, progress: bool = False,
+               desc: str = "images") -> np.ndarray:
+    """(n, H, W) uint8 images of the given rows: the stored frames or event count images."""
+    width, height = shards.sensor_size
+    out = np.empty((len(rows), height, width), np.uint8)
+    for k, row in enumerate(tqdm(rows, desc=desc, unit="bin", leave=False, disable=not progress)):
+        data = shards.read_bin(int(row))
+        if source == "frames":
+            if data.frame is None:
+                raise ShardError(f"bin {data.id} has no intensity frame", path=shards.directory)
+            out[k] = data.frame
+        else:
+            out[k] = count_image(data.x, data.y, data.p, (width, height))
+    return out
+
+
+def continuous_segments(centre_s: np.ndarray, recordings: np.ndarray, rows: np.ndarray,
+                        gap_factor: float = 5.0) -> np.ndarray:
+    """A label per bin (``recording#k``) that changes where the split's bins of a recording jump in time by
+    more than ``gap_factor`` × their median spacing. A split is made of geographic cells, so one traversal's
+    test bins are several disjoint stretches of road: a sequence must not run across the jump."""
+    labels = recordings.astype(object).copy()
+    for name in np.unique(recordings[rows]):
+        mine = rows[recordings[rows] == name]
+        mine = mine[np.argsort(centre_s[mine], kind="stable")]
+        steps = np.diff(centre_s[mine])
+        limit = gap_factor * float(np.median(steps)) if len(steps) else 0.0
+        seg = np.concatenate([[0], np.cumsum(steps > limit)])
+        labels[mine] = [f"{name}#{k}" for k in seg]
+    return labels
+
+
+def evaluate_seqslam(shards: ShardSet, split: str, config: SeqSLAMConfig, *, source: str, phi_m: float,
+                     ns: Sequence[int], no_positive: str, progress: bool = False,
+                     gap_factor: float = 5.0) -> RecallTable:
+    """Recall@N of SeqSLAM for the split's queries against the split's database. Sequences stay inside one
+    continuous stretch of a recording (see :func:`continuous_segments`)."""
+    if source not in ("frames", "events"):
+        raise ConfigError(f"unknown input {source!r}; choose frames or events")
+    if source == "frames" and not shards.has_frames:
+        raise ShardError("the shards have no intensity frames (split with --frames); use --input events",
+                         path=shards.directory)
+    bins = shards.bins
+    db_rows, q_rows = split_rows(bins, split, 0), split_rows(bins, split, 1)
+    if len(db_rows) == 0 or len(q_rows) == 0:
+        raise ShardError(f"the {split} split has {len(db_rows)} database and {len(q_rows)} query bins; "
+                         "evaluation needs both", path=shards.directory)
+    db_images = bin_images(shards, db_rows, source, progress, "database")
+    q_images = bin_images(shards, q_rows, source, progress, "queries")
+    centre = ((bins["t_start"].to_numpy(np.int64) + bins["t_end"].to_numpy(np.int64)) // 2) / 1e6
+    recordings = bins["recording"].astype(str).to_numpy()
+    segment = continuous_segments(centre, recordings, split_rows(bins, split), gap_factor)
+    ranked = seqslam_rank(db_images, q_images, centre[db_rows], segment[db_rows], centre[q_rows],
+                          segment[q_rows], config, max(ns), progress)
+    xy = bins[["easting", "northing"]].to_numpy(dtype=np.float64)
+    return ranked_recall_table(ranked, xy[q_rows], xy[db_rows], recordings[q_rows], phi_m, ns, no_positive)
+
+
+def write_settings(out_dir: Path, config: SeqSLAMConfig, *, shards: Path, split: str, source: str) -> Path:
+    """seqslam.json beside the recalls: what was run, so ``evvpr compare`` can label it."""
+    return write_text_atomic(out_dir / "seqslam.json", json.dumps(
+        {"method": "seqslam", "shards": str(shards), "split": split, "input": source, "config": config.to_dict()},
+        indent=2))

@@ -1,0 +1,114 @@
+"""``evvpr baseline seqslam`` and ``evvpr compare`` (registered in evvpr/cli.py)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from evprep.cli_common import ErrorReportingGroup, quiet_option
+
+
+def _size(text: str) -> tuple[int, int]:
+    from evprep.errors import ConfigError
+
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(p.isdigit() and int(p) > 0 for p in parts):
+        raise ConfigError(f"expected WIDTHxHEIGHT, e.g. 32x24, got {text!r}", where="--size")
+    return int(parts[0]), int(parts[1])
+
+
+@click.group("baseline", cls=ErrorReportingGroup)
+def baseline() -> None:
+    """Non-learned baselines of the paper's comparison."""
+
+
+@baseline.command("seqslam")
+@click.argument("shards", type=click.Path(path_type=Path))
+@click.option("-o", "--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
+              help="Folder for recalls.csv/json, recall_at_n.png, seqslam.json (default runs/seqslam-INPUT-SPLIT).")
+@click.option("--split", type=click.Choice(["test", "train"]), default="test", show_default=True)
+@click.option("--input", "source", type=click.Choice(["frames", "events"]), default="frames", show_default=True,
+              help="The shards' intensity frames, or event count images.")
+@click.option("--size", default="32x24", show_default=True, help="Downsampled image size WIDTHxHEIGHT.")
+@click.option("--patch", type=click.IntRange(min=0), default=8, show_default=True,
+              help="Patch-normalisation patch side in downsampled pixels (0 = off).")
+@click.option("--metric", type=click.Choice(["sad", "l2"]), default="sad", show_default=True,
+              help="Image difference: mean absolute (the original) or RMS (faster).")
+@click.option("--contrast-window", type=click.IntRange(min=0), default=10, show_default=True,
+              help="Database rows of the local contrast enhancement (0 = off).")
+@click.option("--sequence-length", type=click.IntRange(min=1), default=10, show_default=True,
+              help="Queries per matched sequence (1 = single-image matching).")
+@click.option("--v-min", type=float, default=0.8, show_default=True, help="Slowest relative velocity searched.")
+@click.option("--v-max", type=float, default=1.2, show_default=True, help="Fastest relative velocity searched.")
+@click.option("--v-steps", type=click.IntRange(min=1), default=5, show_default=True, help="Velocities searched.")
+@click.option("--phi", type=float, help="True-positive radius φ in metres (default: the manifest's).")
+@click.option("--no-positive", type=click.Choice(["keep", "drop"]), default="keep", show_default=True,
+              help="Queries without a database bin within φ: keep as misses or drop.")
+@quiet_option
+def seqslam_cmd(shards: Path, out_dir: Path | None, split: str, source: str, size: str, patch: int, metric: str,
+                contrast_window: int, sequence_length: int, v_min: float, v_max: float, v_steps: int,
+                phi: float | None, no_positive: str, quiet: bool) -> None:
+    """SeqSLAM on a split of SHARDS: Recall@1/5/10/20 with the same φ and queries as `evvpr eval`."""
+    from evprep.errors import ConfigError, ShardError
+    from evprep.shards import ShardSet
+    from evvpr.baselines.seqslam import SeqSLAMConfig
+    from evvpr.baselines.seqslam_eval import evaluate_seqslam, write_settings
+    from evvpr.evaluate import write_recalls
+
+    if not 0 < v_min <= v_max:
+        raise ConfigError(f"the velocity range needs 0 < --v-min <= --v-max, got {v_min:g} and {v_max:g}")
+    if phi is not None and phi <= 0:
+        raise ConfigError(f"--phi must be positive, got {phi:g}")
+    config = SeqSLAMConfig(size=_size(size), patch=patch, metric=metric, contrast_window=contrast_window,
+                           sequence_length=sequence_length, v_min=v_min, v_max=v_max, v_steps=v_steps)
+    if not shards.is_dir():
+        raise ShardError("no such shard directory", path=shards)
+    shard_set = ShardSet(shards)
+    phi_m = phi if phi is not None else float(shard_set.thresholds["phi_m"])
+    result = evaluate_seqslam(shard_set, split, config, source=source, phi_m=phi_m, ns=(1, 5, 10, 20),
+                              no_positive=no_positive, progress=not quiet)
+    out_dir = out_dir or Path("runs") / f"seqslam-{source}-{split}"
+    write_recalls(result, out_dir)
+    write_settings(out_dir, config, shards=shards, split=split, source=source)
+    click.echo(result.table.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
+    overall = result.table[result.table["recording"] == "all"].iloc[0]
+    handling = "counted as misses" if no_positive == "keep" else "left out"
+    click.echo(f"SeqSLAM ({source}, L = {sequence_length}) on {split}: {int(overall['queries'])} queries, "
+               f"{int(overall['without_positive'])} without a database bin within {phi_m:g} m ({handling}); "
+               f"wrote {out_dir}")
+
+
+@click.command("compare")
+@click.argument("runs", nargs=-1, metavar="RUN ...")
+@click.option("--seqslam", "seqslam_dirs", multiple=True, metavar="OUT",
+              help="Output folder of `evvpr baseline seqslam` (repeatable).")
+@click.option("-o", "--out", "prefix", required=True, type=click.Path(path_type=Path),
+              help="Prefix of the tables: PREFIX.csv (R@1), PREFIX-long.csv, PREFIX.md.")
+@click.option("--split", type=click.Choice(["test", "train"]), default="test", show_default=True,
+              help="Which eval-SPLIT folder of a run directory to read.")
+@click.option("--group", "groups", multiple=True, metavar="LABEL=GLOB",
+              help="Merge the recordings matching GLOB into one column LABEL (repeatable, in column order).")
+@click.option("--chart", type=click.Path(dir_okay=False, path_type=Path),
+              help="Also draw a bar chart of every method's overall Recall@N (PNG).")
+@click.option("--title", default="", help="Title of the chart.")
+@click.option("--allow-mismatch", is_flag=True, help="Compare even if φ or the queries differ between inputs.")
+def compare_cmd(runs: tuple[str, ...], seqslam_dirs: tuple[str, ...], prefix: Path, split: str,
+                groups: tuple[str, ...], chart: Path | None, title: str, allow_mismatch: bool) -> None:
+    """Per-recording Recall@N of several runs (RUN or LABEL=RUN) in the paper's Table 3 layout."""
+    from evprep.errors import ConfigError
+    from evvpr.compare import bar_chart, compare, load_result, markdown, wide, write_comparison
+
+    parsed = []
+    for g in groups:
+        label, sep, pattern = g.partition("=")
+        if not sep or not label or not pattern:
+            raise ConfigError(f"expected LABEL=GLOB, got {g!r}", where="--group")
+        parsed.append((label, pattern))
+    results = [load_result(r, split) for r in runs] + [load_result(s, split) for s in seqslam_dirs]
+    long = compare(results, parsed, allow_mismatch)
+    written = write_comparison(long, prefix)
+    if chart is not None:
+        written.append(bar_chart(long, chart, title))
+    click.echo(markdown(wide(long, "R@1"), "Recall@1 (%)"))
+    click.echo("wrote " + ", ".join(str(p) for p in written))

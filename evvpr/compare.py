@@ -1,0 +1,182 @@
+"""Several evaluations side by side: the paper's Table 3 layout (methods × recordings, Recall@1) as CSV and
+Markdown, the other N alongside, and the ablation bar charts.
+
+Inputs are what ``evvpr eval`` and ``evvpr baseline seqslam`` write (``recalls.json``). Recordings can be
+merged into conditions (``cloud=*cloud*``): a group's recall is recomputed exactly from the per-recording
+hits (R@N × denominator, where the denominator is all queries with ``keep`` and the queries with a positive
+with ``drop``), not averaged."""
+
+from __future__ import annotations
+
+import fnmatch
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from evprep.atomic import atomic_path, write_text_atomic
+from evprep.errors import ConfigError, FormatError
+
+
+@dataclass(frozen=True)
+class MethodResult:
+    label: str
+    table: pd.DataFrame  # recording, queries, without_positive, R@N ...
+    phi_m: float
+    no_positive: str
+    path: Path
+
+
+def find_recalls(path: Path, split: str = "test") -> Path:
+    """recalls.json of a run directory (RUN/eval-SPLIT), an evaluation folder, or the file itself."""
+    for candidate in (path, path / "recalls.json", path / f"eval-{split}" / "recalls.json"):
+        if candidate.is_file() and candidate.name.endswith(".json"):
+            return candidate
+    raise ConfigError(f"no recalls.json here nor in eval-{split}/ (run `evvpr eval` or `evvpr baseline seqslam` "
+                      "first)", path=path)
+
+
+def default_label(path: Path, recalls: Path) -> str:
+    settings = recalls.parent / "seqslam.json"
+    if settings.is_file():
+        source = json.loads(settings.read_text(encoding="utf-8")).get("input", "frames")
+        return "SeqSLAM" if source == "frames" else f"SeqSLAM ({source})"
+    folder = recalls.parent
+    return folder.parent.name if folder.name.startswith("eval-") else folder.name
+
+
+def load_result(spec: str, split: str = "test", label: str | None = None) -> MethodResult:
+    """``PATH`` or ``LABEL=PATH``."""
+    if label is None and "=" in spec and not Path(spec).exists():
+        label, spec = spec.split("=", 1)
+    path = Path(spec)
+    recalls = find_recalls(path, split)
+    try:
+        data = json.loads(recalls.read_text(encoding="utf-8"))
+        table = pd.DataFrame(data["rows"])
+        phi_m, no_positive = float(data["phi_m"]), str(data["no_positive"])
+    except (ValueError, KeyError, TypeError) as err:
+        raise FormatError(f"not a recalls.json written by evvpr ({err})", path=recalls) from err
+    if "recording" not in table or "queries" not in table or not any(c.startswith("R@") for c in table):
+        raise FormatError("expected rows with recording, queries and R@N", path=recalls)
+    return MethodResult(label or default_label(path, recalls), table, phi_m, no_positive, recalls)
+
+
+def recall_columns(table: pd.DataFrame) -> list[str]:
+    return sorted((c for c in table.columns if c.startswith("R@")), key=lambda c: int(c[2:]))
+
+
+def group_recordings(result: MethodResult, groups: Sequence[tuple[str, str]]) -> pd.DataFrame:
+    """Rows per group (label, glob over recording names) plus ``all``; exact recomputation of R@N."""
+    table = result.table[result.table["recording"] != "all"]
+    cols = recall_columns(result.table)
+    rows = []
+    for label, pattern in groups:
+        part = table[[fnmatch.fnmatchcase(str(r), pattern) for r in table["recording"]]]
+        queries = part["queries"].to_numpy(np.int64)
+        without = part["without_positive"].to_numpy(np.int64)
+        denominator = queries if result.no_positive == "keep" else queries - without
+        row: dict[str, object] = {"recording": label, "queries": int(queries.sum()), "without_positive":
+                                  int(without.sum())}
+        total = denominator.sum()
+        for c in cols:
+            hits = np.round(part[c].to_numpy(np.float64) / 100.0 * denominator).sum()
+            row[c] = 100.0 * hits / total if total else float("nan")
+        rows.append(row)
+    rows.append(result.table[result.table["recording"] == "all"].iloc[0].to_dict())
+    return pd.DataFrame(rows)
+
+
+def compare(results: Sequence[MethodResult], groups: Sequence[tuple[str, str]] = (),
+            allow_mismatch: bool = False) -> pd.DataFrame:
+    """Long table: method, recording, queries, without_positive, R@N ... (recordings in first-seen order)."""
+    if not results:
+        raise ConfigError("nothing to compare: give at least one run or --seqslam folder")
+    labels = [r.label for r in results]
+    if len(set(labels)) != len(labels):
+        raise ConfigError(f"two inputs have the same label ({', '.join(labels)}); name them LABEL=PATH")
+    if not allow_mismatch:
+        phis = {r.phi_m for r in results}
+        if len(phis) > 1:
+            raise ConfigError("the inputs were evaluated with different φ ("
+                              + ", ".join(f"{r.label} {r.phi_m:g} m" for r in results)
+                              + "); pass --allow-mismatch to compare anyway")
+        counts = {r.label: dict(zip(r.table["recording"], r.table["queries"], strict=True)) for r in results}
+        first = results[0].label
+        for label, c in counts.items():
+            if c != counts[first]:
+                raise ConfigError(f"{label} and {first} were evaluated on different queries (per-recording counts "
+                                  "differ); pass --allow-mismatch to compare anyway")
+    parts = []
+    for r in results:
+        table = group_recordings(r, groups) if groups else r.table
+        parts.append(table.assign(method=r.label, phi_m=r.phi_m))
+    long = pd.concat(parts, ignore_index=True)
+    return long[["method", "recording", "queries", "without_positive", *recall_columns(long), "phi_m"]]
+
+
+def wide(long: pd.DataFrame, column: str = "R@1") -> pd.DataFrame:
+    """Methods × recordings (the paper's Table 3 layout), recordings in first-seen order, ``all`` last."""
+    order = [r for r in dict.fromkeys(long["recording"]) if r != "all"] + ["all"]
+    methods = list(dict.fromkeys(long["method"]))
+    table = long.pivot(index="method", columns="recording", values=column)
+    return table.reindex(index=methods, columns=[c for c in order if c in table.columns])
+
+
+def markdown(table: pd.DataFrame, title: str) -> str:
+    header = "| method | " + " | ".join(str(c) for c in table.columns) + " |"
+    lines = [f"**{title}**", "", header, "|" + "---|" * (len(table.columns) + 1)]
+    for method, row in table.iterrows():
+        cells = ["" if pd.isna(v) else f"{v:.2f}" for v in row]
+        lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_comparison(long: pd.DataFrame, prefix: Path) -> list[Path]:
+    """PREFIX.csv (R@1, methods × recordings), PREFIX-long.csv (every N), PREFIX.md (a table per N)."""
+    prefix.parent.mkdir(parents=True, exist_ok=True)
+    csv_path = prefix.with_name(prefix.name + ".csv")
+    long_path = prefix.with_name(prefix.name + "-long.csv")
+    md_path = prefix.with_name(prefix.name + ".md")
+    cols = recall_columns(long)
+    write_text_atomic(csv_path, wide(long, cols[0]).to_csv(float_format="%.2f"))
+    write_text_atomic(long_path, long.to_csv(index=False, float_format="%.2f"))
+    phi = ", ".join(f"{v:g}" for v in sorted(set(long["phi_m"])))
+    sections = [markdown(wide(long, c), f"Recall@{c[2:]} (%), φ = {phi} m") for c in cols]
+    write_text_atomic(md_path, "\n\n".join(sections) + "\n")
+    return [csv_path, long_path, md_path]
+
+
+def bar_chart(long: pd.DataFrame, path: Path, title: str, recording: str = "all") -> Path:
+    """Grouped bars: Recall@N of each method on one recording (default overall) — the ablation figures."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = long[long["recording"] == recording]
+    cols = recall_columns(long)
+    methods = list(dict.fromkeys(rows["method"]))
+    fig, ax = plt.subplots(figsize=(1.2 + 1.1 * len(methods), 3.6))
+    width = 0.8 / len(cols)
+    x = np.arange(len(methods))
+    for k, c in enumerate(cols):
+        values = [float(rows[rows["method"] == m][c].iloc[0]) for m in methods]
+        bars = ax.bar(x + (k - (len(cols) - 1) / 2) * width, values, width, label=f"R@{c[2:]}")
+        ax.bar_label(bars, fmt="%.0f", fontsize=6)
+    ax.set_xticks(x, methods, fontsize=8)
+    ax.set_ylim(0, 118)  # room above the 100 % bars for the legend
+    ax.set_yticks(range(0, 101, 20))
+    ax.set_ylabel("Recall (%)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, ncols=len(cols), loc="upper center", frameon=False)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
+    plt.close(fig)
+    return path

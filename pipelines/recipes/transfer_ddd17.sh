@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+# The paper's transfer experiment (Table 2): the model trained on RobotCar's emulated events (the `all` model
+# of robotcar.sh), tested without fine-tuning on DDD17's real events; DDD17 is test-only, φ = 60 m.
+#   pipelines/recipes/transfer_ddd17.sh DATA_ROOT [OUT] | --sample [OUT] | --tiny [OUT]
+# DATA_ROOT holds the DDD17 freeway recordings rec*.hdf5 (the paper used 6). ROBOTCAR_RUN names the trained
+# run (default: the robotcar recipe's OUT/runs/all for the same mode, trained first if missing).
+# Paper: R@1 73.3–80.2 %, R@5 88.5–92.2 % over the 6 recordings.
+# Outputs: OUT/shards, OUT/runs/robotcar-on-ddd17, OUT/transfer-ddd17.{csv,md}.
+source "$(dirname "$0")/lib.sh"
+parse_args transfer-ddd17 "$@"
+case "$MODE" in
+  real) default_run="$ROOT_DIR/data/recipes/robotcar/runs/all" ;;
+  *) default_run="$ROOT_DIR/data/recipes/robotcar-$MODE/runs/all" ;;
+esac
+RUN="${ROBOTCAR_RUN:-$default_run}"
+if [ ! -f "$RUN/.done" ] && [ -z "${ROBOTCAR_RUN:-}" ] && [ "$MODE" != real ]; then
+  "$RECIPES/robotcar.sh" "--$MODE" "$(dirname "$(dirname "$RUN")")"
+fi
+[ -d "$RUN" ] || { echo "Error: $RUN: no trained RobotCar run (run robotcar.sh first or set ROBOTCAR_RUN)" >&2; exit 1; }
+
+SHARDS="$OUT/shards"
+if [ "$MODE" = tiny ]; then
+  # another tiny world (seed 1) stands in for the other dataset
+  if [ ! -f "$SHARDS/manifest.json" ]; then
+    python -c "import sys; from pathlib import Path; from evprep.synth.dataset import make_tiny_dataset, tiny_config; \
+from evprep.dataset import build_split; from dataclasses import replace; \
+d = make_tiny_dataset(Path(sys.argv[1]) / 'world1', seed=1); \
+build_split(sorted((d.parent / 'recordings').glob('*.h5')), Path(sys.argv[1]) / 'shards', \
+replace(tiny_config(seed=1), test_fraction=1.0, phi_m=60.0), overwrite=True, progress=False)" "$OUT"
+  fi
+else
+  if [ "$MODE" = sample ]; then synth_sample ddd17; SRC="$OUT/raw/ddd17"; FLAGS=("${SAMPLE_SPLIT[@]}")
+  else SRC="$ROOT"; FLAGS=(); fi
+  mkdir -p "$OUT/recordings"
+  recs=()
+  for f in "$SRC"/*.hdf5; do
+    [ -f "$f" ] || { echo "Error: $SRC: no .hdf5 recordings" >&2; exit 1; }
+    rec="$OUT/recordings/$(basename "$f" .hdf5).h5"
+    [ -f "$rec" ] || evprep convert ddd17 "$f" -o "$rec" -q
+    recs+=("$rec")
+  done
+  split_once "$SHARDS" "$ROOT_DIR/pipelines/ddd17.toml" "${recs[@]}" -- ${FLAGS[@]+"${FLAGS[@]}"}
+fi
+phi="$(python -c "import json, sys; print(json.load(open(sys.argv[1]))['thresholds']['phi_m'])" "$SHARDS/manifest.json")"
+eval_on robotcar-on-ddd17 "$RUN" "$SHARDS" --phi "$phi"
+compare_runs "$OUT/transfer-ddd17" "RobotCar→DDD17=$OUT/runs/robotcar-on-ddd17"
