@@ -87,7 +87,8 @@ def test_netvlad_on_frames_against_events_and_seqslam(tiny_shards: Path, tmp_pat
     (the same network with the frames representation), SeqSLAM; same queries, same φ."""
     runner = CliRunner()
     tiny_toml = str(Path(__file__).parents[2] / "pipelines" / "tiny.toml")
-    short = ["--config", tiny_toml, "--set", "train.max_steps=3", "--set", "train.epochs=1", "-q"]
+    short = ["--config", tiny_toml, "--set", "train.max_steps=2", "--set", "train.epochs=1", "--set",
+             "train.val_fraction=0", "--set", "train.kmeans_samples=500", "-q"]
     for name, extra in (("event-vpr", []), ("netvlad-frames", ["--set", "model.representation=frames"])):
         run = tmp_path / name
         r = runner.invoke(main, ["train", str(tiny_shards), "--out", str(run), *short, *extra])
