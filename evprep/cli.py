@@ -16,6 +16,10 @@ from evprep.cli_common import (
     overwrite_option,
     quiet_option,
 )
+from evprep.cli_emulate import convert_robotcar, emulate_cmd
+from evprep.cli_export import export_cmd
+from evprep.cli_sources import convert_brisbane, convert_ddd17, convert_h5
+from evprep.cli_split import plot_cmd, split_cmd, stats_cmd, verify_cmd
 
 
 @click.group(cls=ErrorReportingGroup, context_settings={"help_option_names": ["-h", "--help"]})
@@ -104,20 +108,11 @@ def synth(output: Path, preset: str, seed: int, formats: str, jobs: int) -> None
     write_sample(output, preset=preset, seed=seed, formats=parse_formats(formats), jobs=jobs, log=click.echo)
 
 
-# -- commands from the other parts of the toolkit ---------------------------------------------------
-# Each area keeps its commands in its own module and registers them here, one line each.
-# (BEGIN command registrations)
-from evprep.cli_split import split_cmd; main.add_command(split_cmd)  # noqa: E402, E702, I001
-from evprep.cli_split import stats_cmd; main.add_command(stats_cmd)  # noqa: E402, E702, I001
-from evprep.cli_split import verify_cmd; main.add_command(verify_cmd)  # noqa: E402, E702, I001
-from evprep.cli_split import plot_cmd; main.add_command(plot_cmd)  # noqa: E402, E702, I001
-from evprep.cli_sources import convert_ddd17; convert.add_command(convert_ddd17)  # noqa: E402, E702, I001
-from evprep.cli_sources import convert_brisbane; convert.add_command(convert_brisbane)  # noqa: E402, E702, I001
-from evprep.cli_sources import convert_h5; convert.add_command(convert_h5)  # noqa: E402, E702, I001
-from evprep.cli_emulate import emulate_cmd; main.add_command(emulate_cmd)  # noqa: E402, E702, I001
-from evprep.cli_emulate import convert_robotcar; convert.add_command(convert_robotcar)  # noqa: E402, E702, I001
-from evprep.cli_export import export_cmd; main.add_command(export_cmd)  # noqa: E402, E702, I001
-# (END command registrations)
+# -- commands that live in their own modules (one module per area) --------------------------------
+for _command in (split_cmd, stats_cmd, verify_cmd, plot_cmd, emulate_cmd, export_cmd):
+    main.add_command(_command)
+for _command in (convert_ddd17, convert_brisbane, convert_h5, convert_robotcar):
+    convert.add_command(_command)
 
 
 if __name__ == "__main__":
