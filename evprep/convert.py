@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from evprep.counts import format_counts
 from evprep.errors import SourceError
 from evprep.events import MonotonicGuard
 from evprep.geo import path_length
@@ -41,9 +42,8 @@ class ConvertSummary:
             f" ({self.crs}, {self.distance_m:,.0f} m)",
             f"  converted in {self.seconds:.1f} s ({rate:.1f} M events/s)",
         ]
-        skipped = {k: v for k, v in sorted(self.counts.items()) if v}
-        if skipped:
-            out.append("  skipped or repaired: " + ", ".join(f"{k} {v:,}" for k, v in skipped.items()))
+        if skipped := format_counts(self.counts):
+            out.append("  skipped or repaired: " + skipped)
         return out
 
 

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from evprep.counts import format_counts
 from evprep.geo import path_length
 from evprep.recording import Recording
 
@@ -40,7 +41,7 @@ def recording_summary(path: Path) -> dict[str, Any]:
 
 def format_summary(s: dict[str, Any]) -> list[str]:
     start = dt.datetime.fromtimestamp(s["start_us"] / 1e6, tz=dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
-    skipped = {k: v for k, v in sorted(s["counts"].items()) if v}
+    skipped = format_counts(s["counts"])
     width, height = s["sensor_size"]
     lines = [
         s["path"],
@@ -53,6 +54,6 @@ def format_summary(s: dict[str, Any]) -> list[str]:
         f"  distance    {s['distance_m']:,.1f} m",
         f"  frames      {s['frames']:,}",
         f"  file        {s['file_size'] / 1e6:,.1f} MB ({s['compression']})",
-        "  skipped     " + (", ".join(f"{k} {v:,}" for k, v in skipped.items()) if skipped else "nothing"),
+        "  skipped     " + (skipped or "nothing"),
     ]
     return lines

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from evprep.counts import format_counts
 from evprep.emulator.interpolate import InterpolationConfig
 from evprep.emulator.params import DvsParams
 from evprep.emulator.pipeline import Emulation, prepare_frame
@@ -47,9 +48,8 @@ class EmulateSummary:
             f"(ON {self.on:,}, OFF {self.off:,}, of which shot noise {self.noise:,})",
             f"  emulated in {self.seconds:.1f} s ({fps:,.0f} frames/s)",
         ]
-        skipped = {k: v for k, v in sorted(self.counts.items()) if v}
-        if skipped:
-            out.append("  skipped or repaired: " + ", ".join(f"{k} {v:,}" for k, v in skipped.items()))
+        if skipped := format_counts(self.counts):
+            out.append("  skipped or repaired: " + skipped)
         return out
 
 
