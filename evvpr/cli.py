@@ -3,12 +3,23 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import click
 
 from evprep.cli_common import ErrorReportingGroup, quiet_option
 from evvpr import __version__
+
+
+def config_options(f: Callable[..., Any]) -> Callable[..., Any]:
+    """``--config FILE.toml`` and repeatable ``--set SECTION.KEY=VALUE``, shared by train and init."""
+    f = click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE",
+                     help="Override one configuration value (repeatable), e.g. --set train.lr=1e-5.")(f)
+    return click.option("--config", "config_file", type=click.Path(dir_okay=False, path_type=Path),
+                        help="TOML configuration (e.g. pipelines/event_vpr.toml).")(f)
+
 
 device_option = click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True,
                              help="Where the network runs (under torchrun: one process per GPU).")
@@ -42,10 +53,7 @@ def main() -> None:
 @click.argument("shards", type=click.Path(path_type=Path))
 @click.option("--out", "run_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="Run directory (config.toml, metrics.csv, last.pt, best.pt).")
-@click.option("--config", "config_file", type=click.Path(dir_okay=False, path_type=Path),
-              help="TOML configuration (e.g. pipelines/event_vpr.toml).")
-@click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE",
-              help="Override one configuration value (repeatable), e.g. --set train.lr=1e-5.")
+@config_options
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its last.pt.")
 @device_option
 @quiet_option
@@ -161,10 +169,7 @@ def embed(run: Path, shards: Path, output: Path, split: str, batch_size: int | N
 @click.argument("shards", type=click.Path(path_type=Path))
 @click.option("--out", "run_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="Folder for init.pt (and config.toml).")
-@click.option("--config", "config_file", type=click.Path(dir_okay=False, path_type=Path),
-              help="TOML configuration, the same as for evvpr train.")
-@click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE",
-              help="Override one configuration value (repeatable).")
+@config_options
 @device_option
 @quiet_option
 def init_cmd(shards: Path, run_dir: Path, config_file: Path | None, overrides: tuple[str, ...], device: str,
