@@ -31,7 +31,9 @@ class ModelConfig:
     crop: str = "none"
     resize: str = "none"
     resize_mode: str = "nearest"
+    normalize: str = "none"  # per-sample scaling of the network input: "none" [ref] or "rms" (root mean square)
     backbone: str = "resnet34"
+    backbone_cut: str = "layer4"  # last ResNet stage kept: "layer4" [paper] or "layer3" (stride 16, small inputs)
     weights: str = ""  # local torchvision state_dict file; empty = random init (weights=None)
     clusters: int = 64  # NetVLAD K [ref]
 
@@ -64,6 +66,8 @@ class TrainConfig:
     validation: str = "train-holdout"  # "train-holdout" (a fraction of training queries) or "test"
     val_fraction: float = 0.1
     grad_clip: float = 0.0  # max gradient norm; 0 = no clipping
+    augment_shift_px: int = 0  # training bins translated by up to ± this many sensor pixels; 0 = off
+    augment_drop: float = 0.0  # fraction of a training bin's events dropped at random; 0 = off
     amp: bool = True  # bfloat16 autocast, on CUDA only
     seed: int = 0
     num_workers: int = 0
@@ -117,10 +121,12 @@ def _check(config: Config) -> Config:
     choices = {
         "model.representation": (m.representation, REPRESENTATIONS),
         "model.backbone": (m.backbone, BACKBONES),
+        "model.backbone_cut": (m.backbone_cut, ("layer4", "layer3")),
         "model.est_kernel": (m.est_kernel, ("table", "direct")),
         "model.est_init": (m.est_init, ("exact", "regression")),
         "model.input": (m.input, ("reference", "custom")),
         "model.resize_mode": (m.resize_mode, ("nearest", "bilinear")),
+        "model.normalize": (m.normalize, ("none", "rms")),
         "mining.distance": (mi.distance, ("l2", "squared")),
         "mining.violation": (mi.violation, ("l2", "squared")),
         "train.optimizer": (t.optimizer, ("adam", "sgd")),
@@ -143,6 +149,10 @@ def _check(config: Config) -> Config:
     for key, value in positive.items():
         if not value > 0:
             raise ConfigError(f"must be positive, got {value}", where=key)
+    if t.augment_shift_px < 0:
+        raise ConfigError(f"must be 0 or more, got {t.augment_shift_px}", where="train.augment_shift_px")
+    if not 0.0 <= t.augment_drop < 1.0:
+        raise ConfigError(f"must be in [0, 1), got {t.augment_drop}", where="train.augment_drop")
     if not 0.0 <= t.val_fraction < 1.0:
         raise ConfigError(f"must be in [0, 1), got {t.val_fraction}", where="train.val_fraction")
     if not e.recall_n or any(n < 1 for n in e.recall_n):

@@ -6,6 +6,7 @@ HDF5 files lazily and re-opens them in forked DataLoader workers, so a dataset c
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -102,17 +103,68 @@ class Tuple(NamedTuple):
     negatives: tuple[int, ...]
 
 
+@dataclass(frozen=True)
+class Augment:
+    """Training-time jitter of one bin: a random translation of up to ``shift_px`` sensor pixels in x and y
+    (events pushed off the sensor are lost, a frame is shifted with zero fill), then each event dropped with
+    probability ``drop``. Every bin of a tuple gets its own draw, so the network sees the same place from
+    slightly different viewpoints and event densities (a few hundred training places are easy to memorise)."""
+
+    shift_px: int = 0
+    drop: float = 0.0
+
+    @property
+    def active(self) -> bool:
+        return self.shift_px > 0 or self.drop > 0
+
+    def __call__(self, sample: Sample, sensor_size: tuple[int, int], rng: np.random.Generator) -> Sample:
+        events, frame = sample.events, sample.frame
+        dx, dy = (int(v) for v in rng.integers(-self.shift_px, self.shift_px + 1, 2)) if self.shift_px else (0, 0)
+        width, height = sensor_size
+        keep = np.ones(len(events), dtype=bool)
+        if dx or dy:
+            events = events.copy()
+            events[:, 0] += dx
+            events[:, 1] += dy
+            keep &= (events[:, 0] >= 0) & (events[:, 0] < width) & (events[:, 1] >= 0) & (events[:, 1] < height)
+            if frame is not None:
+                frame = _shift_image(frame, dx, dy)
+        if self.drop > 0:
+            keep &= rng.random(len(events)) >= self.drop
+        return Sample(sample.index, events[keep], frame)
+
+
+def _shift_image(image: np.ndarray, dx: int, dy: int) -> np.ndarray:
+    out = np.zeros_like(image)
+    h, w = image.shape
+    out[max(dy, 0):h + min(dy, 0), max(dx, 0):w + min(dx, 0)] = image[max(-dy, 0):h - max(dy, 0),
+                                                                      max(-dx, 0):w - max(dx, 0)]
+    return out
+
+
 class TupleDataset(Dataset[list[Sample]]):
-    def __init__(self, dataset: ShardDataset, tuples: Sequence[Tuple]):
+    """The bins of training tuples; with an active ``augment``, tuple ``i`` is jittered by a generator seeded
+    with ``seed + [first + i]`` (``first``: the position of ``tuples[0]`` in its chunk), so a resumed run draws
+    exactly what the interrupted one would have."""
+
+    def __init__(self, dataset: ShardDataset, tuples: Sequence[Tuple], augment: Augment | None = None,
+                 seed: Sequence[int] = (), first: int = 0):
         self.dataset = dataset
         self.tuples = list(tuples)
+        self.augment = augment if augment is not None and augment.active else None
+        self.seed = list(seed)
+        self.first = first
 
     def __len__(self) -> int:
         return len(self.tuples)
 
     def __getitem__(self, i: int) -> list[Sample]:
         tup = self.tuples[i]
-        return [self.dataset[r] for r in (tup.query, tup.positive, *tup.negatives)]
+        samples = [self.dataset[r] for r in (tup.query, tup.positive, *tup.negatives)]
+        if self.augment is None:
+            return samples
+        rng = np.random.default_rng([*self.seed, self.first + i])
+        return [self.augment(s, self.dataset.sensor_size, rng) for s in samples]
 
 
 class TupleBatch(NamedTuple):

@@ -36,7 +36,7 @@ from evprep.errors import ConfigError, ShardError
 from evprep.shards import ShardSet
 from evvpr.checkpoint import checkpoint_config, load_checkpoint, save_checkpoint
 from evvpr.config import Config, apply_values, resolve_from_manifest, to_toml
-from evvpr.data import IndexSubset, ShardDataset, Tuple, TupleDataset, collate_samples, collate_tuples
+from evvpr.data import Augment, IndexSubset, ShardDataset, Tuple, TupleDataset, collate_samples, collate_tuples
 from evvpr.evaluate import compute_descriptors, recall_table
 from evvpr.losses import batch_loss
 from evvpr.mining import Miner, neighbours_within, plan_chunks
@@ -419,7 +419,10 @@ def _fit(shard_dir: Path, run_dir: Path, config: Config | None, resume: bool, re
             mine_tuples = [Tuple(r[0], r[1], tuple(r[2:])) for r in state.tuples[world.rank]]
             end = min(len(mine_tuples), state.chunk_steps * t.batch_size)
             start = state.chunk_step * t.batch_size
-            loader = DataLoader(TupleDataset(data.dataset, mine_tuples[start:end]), batch_size=t.batch_size,
+            jitter = Augment(t.augment_shift_px, t.augment_drop)
+            tuples = TupleDataset(data.dataset, mine_tuples[start:end], jitter,
+                                  seed=[t.seed, state.epoch, state.chunk, world.rank], first=start)
+            loader = DataLoader(tuples, batch_size=t.batch_size,
                                 shuffle=False, num_workers=t.num_workers, collate_fn=collate_tuples)
             train_model.train()
             fetch_start = time.perf_counter()

@@ -77,9 +77,12 @@ PRESETS: dict[str, Preset] = {
     "small": Preset("small", 300.0, (_t("day1", "day", 1, 11.0), _t("night1", "night", 2, 22.5)),
                     distance_m=170.0, cruise_mps=12.0, render_hz=50.0,
                     description="170 m of a 300 m loop by day and by night (the CI end-to-end test)"),
-    "quickstart": Preset("quickstart", 900.0, (_t("day1", "day", 1, 11.0), _t("night1", "night", 2, 22.5),
-                                               _t("rain1", "rain", 3, 16.0)),
-                         cruise_mps=12.0, render_hz=60.0, description="a 900 m loop by day, by night and in the rain"),
+    # 1.5 km: on a 900 m loop the 235 training places get memorised (train R@1 ~90 %) and the trained network
+    # beat the untrained one by 11.5 test R@1 points (56.1 vs 44.6); with 448 training places, by 20.3.
+    "quickstart": Preset("quickstart", 1500.0, (_t("day1", "day", 1, 11.0), _t("night1", "night", 2, 22.5),
+                                                _t("rain1", "rain", 3, 16.0)),
+                         cruise_mps=12.0, render_hz=60.0,
+                         description="a 1.5 km loop by day, by night and in the rain"),
     "full": Preset("full", 3000.0, (_t("day1", "day", 1, 10.0), _t("day2", "day", 2, 14.5),
                                     _t("dusk1", "dusk", 3, 19.0), _t("night1", "night", 4, 23.0),
                                     _t("fog1", "fog", 5, 7.5), _t("rain1", "rain", 6, 16.0)),

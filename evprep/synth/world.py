@@ -291,8 +291,9 @@ CONDITIONS: dict[str, Condition] = {
     # Night: unlit surfaces stay below ~3 DN, where v2e's lin-log response is flat, so the events come from
     # lamp pools, lit windows, signs and the headlight cone; shot noise and a narrower photoreceptor
     # bandwidth (DAVIS pixels are slow in the dark) add noise and smear edges. The headlight-lit road and
-    # lit windows on black walls are high-contrast edges, so night still gives about as many events as day
-    # (MVSEC's night sequences have about 4× fewer per second: see docs/quickstart.md).
+    # lit windows on black walls are high-contrast edges, so night gives more events than day here, where
+    # MVSEC's night has ~4× fewer: darker nights (a 20–30 Hz cutoff, dimmer lamps) came closer to that but
+    # made the quickstart's night queries unrecognisable even after training (README, "Limits of the world").
     "night": Condition("night", ambient=0.004, contrast=0.9, sky=0.03, lamps=0.08, headlights=0.15,
                        frame_noise_dn=6.0, shot_noise_hz=1.0, cutoff_hz=60.0, lit_above=0.75),
     "fog": Condition("fog", ambient=0.8, contrast=0.75, sky=0.8, fog_m=80.0, frame_noise_dn=2.0, shot_noise_hz=0.05),

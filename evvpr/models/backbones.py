@@ -13,6 +13,10 @@ from evprep.errors import ConfigError
 
 # feature dimension D of each cropped backbone
 FEATURE_DIMS = {"resnet18": 512, "resnet34": 512, "resnet50": 2048, "vgg16": 512, "alexnet": 256}
+#: ResNet stages a backbone may end after: "layer4" is the paper's (avgpool + fc removed); "layer3" crops one
+#: stage more (stride 16 instead of 32, the "conv4" cut of the VPR benchmarks): twice the feature map per
+#: side, a quarter of the parameters, for small inputs where layer4 would leave NetVLAD a 2×2 map.
+RESNET_CUTS = ("layer4", "layer3")
 
 
 def _load_weights(model: nn.Module, path: str) -> None:
@@ -38,8 +42,8 @@ def _load_weights(model: nn.Module, path: str) -> None:
     model.load_state_dict(compatible, strict=False)
 
 
-def build_backbone(name: str, in_channels: int, weights: str = "") -> tuple[nn.Module, int]:
-    """(module mapping (B, in_channels, H, W) → (B, D, h, w), D)."""
+def build_backbone(name: str, in_channels: int, weights: str = "", cut: str = "layer4") -> tuple[nn.Module, int]:
+    """(module mapping (B, in_channels, H, W) → (B, D, h, w), D); ``cut`` is the last ResNet stage kept."""
     if name not in FEATURE_DIMS:
         raise ConfigError(f"unknown backbone {name!r}; expected one of {', '.join(FEATURE_DIMS)}",
                           where="model.backbone")
@@ -49,9 +53,12 @@ def build_backbone(name: str, in_channels: int, weights: str = "") -> tuple[nn.M
     if name.startswith("resnet"):
         # the reference replaces the stem: 7×7, stride 2, no bias, random init
         model.conv1 = nn.Conv2d(in_channels, 64, kernel_size=7, stride=2, padding=3, bias=False)
-        layers = [model.conv1, model.bn1, model.relu, model.maxpool, model.layer1, model.layer2, model.layer3,
-                  model.layer4]
-        return nn.Sequential(*layers), FEATURE_DIMS[name]
+        layers = [model.conv1, model.bn1, model.relu, model.maxpool, model.layer1, model.layer2, model.layer3]
+        if cut == "layer3":
+            return nn.Sequential(*layers), FEATURE_DIMS[name] // 2
+        return nn.Sequential(*layers, model.layer4), FEATURE_DIMS[name]
+    if cut != "layer4":
+        raise ConfigError(f"only ResNet backbones can be cut at {cut}", where="model.backbone_cut")
     features = model.features
     first = features[0]
     features[0] = nn.Conv2d(in_channels, first.out_channels, kernel_size=first.kernel_size, stride=first.stride,

@@ -17,7 +17,8 @@ class EventVPRNet(nn.Module):
         super().__init__()
         self.representation = build_representation(config, sensor_size, init=init)
         self.input_transform = InputTransform(config, sensor_size)
-        self.backbone, dim = build_backbone(config.backbone, self.representation.out_channels, config.weights)
+        self.backbone, dim = build_backbone(config.backbone, self.representation.out_channels, config.weights,
+                                                    config.backbone_cut)
         self.netvlad = NetVLAD(config.clusters, dim)
 
     @property

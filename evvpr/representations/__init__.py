@@ -33,10 +33,15 @@ def build_representation(config: ModelConfig, sensor_size: tuple[int, int], *, i
 
 
 class InputTransform(nn.Module):
-    """Centre crop then resize of the (B, C, H, W) representation.
+    """Centre crop, resize, then (optionally) per-sample normalisation of the (B, C, H, W) representation.
 
     ``reference`` reproduces the EST reference: crop the centred square of the shorter side (260×346 →
-    260×260), then nearest-neighbour resize to 224×224 [ref]."""
+    260×260), then nearest-neighbour resize to 224×224 [ref].
+
+    ``normalize = "rms"`` divides each sample by its root-mean-square value. A voxel grid grows with the
+    number of events in its bin, and that number follows the light, the weather and the speed (a 50 ms bin
+    holds 2–3× fewer events at night or in the rain than by day); a network trained with BatchNorm is not
+    scale-invariant, so without this a query and its database place differ by a condition-wide gain."""
 
     def __init__(self, config: ModelConfig, sensor_size: tuple[int, int]):
         super().__init__()
@@ -54,6 +59,7 @@ class InputTransform(nn.Module):
                 self.crop = parse_size(config.crop, "model.crop")
             self.resize = parse_size(config.resize, "model.resize")
             self.mode = config.resize_mode
+        self.normalize = config.normalize
         if self.crop is not None and (self.crop[0] > height or self.crop[1] > width):
             from evprep.errors import ConfigError
 
@@ -71,6 +77,8 @@ class InputTransform(nn.Module):
                 grid = F.interpolate(grid, size=self.resize, mode="nearest")
             else:
                 grid = F.interpolate(grid, size=self.resize, mode="bilinear", align_corners=False)
+        if self.normalize == "rms":
+            grid = grid / (grid.pow(2).mean(dim=(1, 2, 3), keepdim=True).sqrt() + 1e-6)
         return grid
 
 

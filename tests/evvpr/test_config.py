@@ -38,6 +38,9 @@ def test_int_accepted_for_float_and_string_without_quotes():
     ("train.lr=0", "train.lr: must be positive, got 0.0"),
     ("model.channels=1", "model.channels: needs at least 2 time channels, got 1"),
     ("noequals", "--set: expected section.key=value, got 'noequals'"),
+    ("model.backbone_cut=layer2", "model.backbone_cut: expected one of layer4, layer3, got 'layer2'"),
+    ("train.augment_shift_px=-1", "train.augment_shift_px: must be 0 or more, got -1"),
+    ("train.augment_drop=1", "train.augment_drop: must be in [0, 1), got 1.0"),
 ])
 def test_bad_values_are_config_errors(override, message):
     with pytest.raises(ConfigError) as err:

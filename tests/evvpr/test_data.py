@@ -3,7 +3,16 @@ import pytest
 import torch
 
 from evprep.shards import ShardSet
-from evvpr.data import Sample, ShardDataset, Tuple, TupleDataset, bin_to_events, collate_samples, collate_tuples
+from evvpr.data import (
+    Augment,
+    Sample,
+    ShardDataset,
+    Tuple,
+    TupleDataset,
+    bin_to_events,
+    collate_samples,
+    collate_tuples,
+)
 
 
 def test_bin_to_events_normalises_time_and_polarity():
@@ -63,3 +72,58 @@ def test_frames_requested_but_absent(tmp_path):
     shards = ShardSet(make_tiny_dataset(tmp_path, frames=False))
     with pytest.raises(ValueError, match="has no frame"):
         ShardDataset(shards, frames=True)[0]
+
+
+def _grid_sample() -> Sample:
+    xs, ys = np.meshgrid(np.arange(10, dtype=np.float32), np.arange(8, dtype=np.float32))
+    events = np.column_stack([xs.ravel(), ys.ravel(), np.linspace(0, 1, 80, dtype=np.float32),
+                              np.ones(80, np.float32)])
+    frame = np.arange(80, dtype=np.float32).reshape(8, 10)
+    return Sample(3, events, frame)
+
+
+def test_augment_shift_moves_events_and_frame_together_and_drops_what_leaves_the_sensor():
+    sample = _grid_sample()
+    aug = Augment(shift_px=3)
+    for seed in range(10):
+        dx, dy = (int(v) for v in np.random.default_rng(seed).integers(-3, 4, 2))  # the draw Augment makes
+        out = aug(sample, (10, 8), np.random.default_rng(seed))
+        moved = sample.events.copy()
+        moved[:, 0] += dx
+        moved[:, 1] += dy
+        inside = (moved[:, 0] >= 0) & (moved[:, 0] < 10) & (moved[:, 1] >= 0) & (moved[:, 1] < 8)
+        np.testing.assert_array_equal(out.events, moved[inside])
+        assert len(out.events) == (10 - abs(dx)) * (8 - abs(dy))
+        for y in range(8):
+            for x in range(10):
+                src_y, src_x = y - dy, x - dx
+                inside_src = 0 <= src_y < 8 and 0 <= src_x < 10
+                assert out.frame[y, x] == (sample.frame[src_y, src_x] if inside_src else 0.0)
+        assert out.index == 3 and sample.events[0, 0] == 0  # the input is not modified
+
+
+def test_augment_drop_keeps_about_the_rest_and_inactive_augment_is_identity(tiny_shards):
+    sample = Sample(0, np.zeros((20_000, 4), np.float32), None)
+    out = Augment(drop=0.25)(sample, (346, 260), np.random.default_rng(1))
+    assert 14_500 < len(out.events) < 15_500
+    assert not Augment().active and Augment(drop=0.1).active and Augment(shift_px=1).active
+    dataset = ShardDataset(ShardSet(tiny_shards))
+    tuples = [Tuple(0, 1, (2, 3))]
+    plain = TupleDataset(dataset, tuples, Augment())[0]
+    again = TupleDataset(dataset, tuples)[0]
+    for a, b in zip(plain, again, strict=True):
+        np.testing.assert_array_equal(a.events, b.events)
+
+
+def test_augmented_tuples_are_reproducible_by_position_in_the_chunk(tiny_shards):
+    dataset = ShardDataset(ShardSet(tiny_shards))
+    tuples = [Tuple(0, 1, (2,)), Tuple(3, 4, (5,)), Tuple(6, 7, (8,))]
+    aug = Augment(shift_px=5, drop=0.2)
+    whole = TupleDataset(dataset, tuples, aug, seed=[0, 1, 2, 0])
+    resumed = TupleDataset(dataset, tuples[2:], aug, seed=[0, 1, 2, 0], first=2)
+    for a, b in zip(whole[2], resumed[0], strict=True):
+        np.testing.assert_array_equal(a.events, b.events)
+    other_epoch = TupleDataset(dataset, tuples, aug, seed=[0, 2, 2, 0])
+    assert not np.array_equal(whole[0][0].events, other_epoch[0][0].events)
+    clean = TupleDataset(dataset, tuples)[0][0].events
+    assert len(whole[0][0].events) < len(clean)

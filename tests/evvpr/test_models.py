@@ -70,6 +70,17 @@ def test_resnet34_gives_7x7x512_at_224():
     assert (conv.in_channels, conv.kernel_size, conv.stride, conv.bias) == (18, (7, 7), (2, 2), None)
 
 
+@pytest.mark.parametrize(("name", "dim"), [("resnet18", 256), ("resnet50", 1024)])
+def test_resnet_cut_after_layer3_halves_the_stride(name, dim):
+    net, d = build_backbone(name, 10, "", cut="layer3")
+    assert d == dim
+    assert net(torch.zeros(1, 10, 48, 64)).shape == (1, dim, 3, 4)  # stride 16; layer4 would leave 2×2
+    full, _ = build_backbone(name, 10, "")
+    assert full(torch.zeros(1, 10, 48, 64)).shape[2:] == (2, 2)
+    with pytest.raises(ConfigError, match="only ResNet backbones can be cut at layer3"):
+        build_backbone("vgg16", 10, "", cut="layer3")
+
+
 def test_local_weights_file(tmp_path):
     torch.manual_seed(5)
     reference = torchvision.models.resnet18(weights=None)

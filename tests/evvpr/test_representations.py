@@ -170,6 +170,19 @@ def test_custom_crop_and_resize():
         InputTransform(ModelConfig(input="custom", crop="7x6"), (8, 6))
 
 
+def test_rms_normalisation_removes_each_samples_gain():
+    torch.manual_seed(0)
+    grid = torch.randn(3, 4, 6, 8)
+    scaled = grid * torch.tensor([1.0, 0.3, 7.0]).view(3, 1, 1, 1)  # e.g. night, rain and day event counts
+    transform = InputTransform(ModelConfig(input="custom", normalize="rms"), (8, 6))
+    out = transform(scaled)
+    torch.testing.assert_close(out, transform(grid))
+    torch.testing.assert_close(out.pow(2).mean(dim=(1, 2, 3)), torch.ones(3))
+    assert transform(torch.zeros(1, 4, 6, 8)).abs().sum() == 0  # an empty bin stays empty, no NaN
+    plain = InputTransform(ModelConfig(input="custom"), (8, 6))
+    assert torch.equal(plain(scaled), scaled)
+
+
 def test_frames_representation():
     rep = Frames(SENSOR)
     frames = torch.rand(2, 3, 4)
