@@ -4,7 +4,9 @@
 #   against the day database, test places never seen in training) → stats → train → eval of the trained
 #   network and of the same network untrained → split map and recall chart.
 # Re-running reuses every finished step (delete a step's output to redo it).
-# Usage: pipelines/quickstart.sh [OUT_DIR] (default data/quickstart); JOBS=N sets the parallel processes (2).
+# Usage: pipelines/quickstart.sh [OUT_DIR] (default data/quickstart); JOBS=N sets the parallel conversions (2),
+# SYNTH_JOBS=N the rendering processes (3: one per traversal; on 2 cores three processes finish sooner than
+# two, which would leave the third traversal to render alone at the end).
 set -euo pipefail
 EXTRAS=train
 source "$(dirname "$0")/env.sh"
@@ -13,15 +15,16 @@ OUT="${1:-data/quickstart}"
 PRESET="${PRESET:-quickstart}"
 CONFIG="${CONFIG:-pipelines/quickstart.toml}"
 JOBS="${JOBS:-2}"
+SYNTH_JOBS="${SYNTH_JOBS:-3}"
 RAW="$OUT/raw"
 RECS="$OUT/recordings"
 SHARDS="$OUT/shards"
 RUNS="$OUT/runs"
-step() { printf '\n== %s\n' "$*"; }
+step() { printf '\n== %s   [%d min %02d s so far]\n' "$*" $((SECONDS / 60)) $((SECONDS % 60)); }
 
 step "1/7 synthetic recordings ($PRESET preset) → $RAW"
 if [ ! -f "$RAW/.complete" ]; then
-  evprep synth -o "$RAW" --preset "$PRESET" --formats mvsec -j "$JOBS"
+  evprep synth -o "$RAW" --preset "$PRESET" --formats mvsec -j "$SYNTH_JOBS"
   touch "$RAW/.complete"
 else
   echo "done before ($RAW/.complete)"
@@ -93,3 +96,4 @@ for rec, t in rows["trained"].items():
 EOF
 echo
 echo "split map: $OUT/split.png   recall chart: $OUT/recall.png   tables: $OUT/stats.csv $OUT/recalls.md"
+echo "done in $((SECONDS / 60)) min $((SECONDS % 60)) s (set-up included)"
