@@ -5,8 +5,8 @@
 #   network and of the same network untrained → split map and recall chart.
 # Re-running reuses every finished step (delete a step's output to redo it).
 # Usage: pipelines/quickstart.sh [OUT_DIR] (default data/quickstart); JOBS=N sets the parallel conversions (2),
-# SYNTH_JOBS=N the rendering processes (3: one per traversal; on 2 cores three processes finish sooner than
-# two, which would leave the third traversal to render alone at the end).
+# SYNTH_JOBS=N the rendering processes (3: one per traversal; with two, the third traversal renders alone at
+# the end: on 2 idle cores 2 min 48 s with two processes, 2 min 37 s with three).
 set -euo pipefail
 EXTRAS=train
 source "$(dirname "$0")/env.sh"
