@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -21,6 +22,8 @@ pytest.importorskip("faiss")
 ROOT = Path(__file__).resolve().parents[2]
 #: The README's claim: at least this many R@1 points between trained and untrained on all test queries.
 WIDE_MARGIN = 15.0
+#: What the quickstart writes (3.3 GB of bags, 1.2 GB of recordings, 0.5 GB of shards) plus room to spare.
+DISK_NEEDED = 8 * 1024**3
 
 
 def _quickstart(out: Path) -> str:
@@ -38,6 +41,9 @@ def _recalls(run: Path) -> dict[str, dict]:
 
 @pytest.mark.slow
 def test_quickstart_trains_a_network_that_beats_the_untrained_one(tmp_path):
+    free = shutil.disk_usage(tmp_path).free
+    if free < DISK_NEEDED:
+        pytest.skip(f"the quickstart writes ~5 GB; only {free / 1024**3:.1f} GB free under {tmp_path}")
     out = tmp_path / "qs"
     printed = _quickstart(out)
     for png in ("split.png", "recall.png"):
