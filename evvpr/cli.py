@@ -177,6 +177,7 @@ def init_cmd(shards: Path, run_dir: Path, config_file: Path | None, overrides: t
     """Write RUN/init.pt: the network as `evvpr train` starts it (the untrained baseline for `evvpr eval`)."""
     import torch
 
+    from evprep.atomic import write_text_atomic
     from evprep.shards import ShardSet
     from evvpr.checkpoint import save_checkpoint
     from evvpr.config import load_config, resolve_from_manifest, to_toml
@@ -192,7 +193,7 @@ def init_cmd(shards: Path, run_dir: Path, config_file: Path | None, overrides: t
     model = build_model(config, shard_set.sensor_size).to(torch_device)
     alpha = init_netvlad(model, data, config, torch_device, progress=not quiet)
     run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.toml").write_text(to_toml(config), encoding="utf-8")
+    write_text_atomic(run_dir / "config.toml", to_toml(config))
     path = run_dir / "init.pt"
     save_checkpoint(path, {"config": config.to_dict(), "model": model.state_dict(),
                            "sensor_size": list(shard_set.sensor_size), "state": {"step": 0}})

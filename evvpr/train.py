@@ -32,6 +32,7 @@ from torch import nn
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
+from evprep.atomic import write_text_atomic
 from evprep.errors import ConfigError, ShardError
 from evprep.shards import ShardSet
 from evvpr.checkpoint import checkpoint_config, load_checkpoint, save_checkpoint
@@ -346,9 +347,7 @@ def _fit(shard_dir: Path, run_dir: Path, config: Config | None, resume: bool, re
     data = prepare_data(shards, config)
     if world.main:
         run_dir.mkdir(parents=True, exist_ok=True)
-        tmp = run_dir / "config.toml.partial"
-        tmp.write_text(to_toml(config), encoding="utf-8")
-        os.replace(tmp, run_dir / "config.toml")
+        write_text_atomic(run_dir / "config.toml", to_toml(config))
 
     torch.manual_seed(config.train.seed)
     model = build_model(config, shards.sensor_size).to(device)

@@ -171,10 +171,12 @@ class Traversal:
     def _aps_every(self) -> int:
         return max(1, round(self.spec.render_hz / self.spec.aps_hz))
 
+    def _noise_sigma(self, img: np.ndarray) -> np.ndarray:
+        # Read noise plus signal-dependent shot noise (DN): dark frames get grainy.
+        return np.sqrt(self.condition.frame_noise_dn**2 + 0.5 * np.clip(img, 0, None))
+
     def _aps_noise(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        # Read noise plus signal-dependent shot noise, then 8-bit quantisation: dark frames get grainy.
-        sigma = np.sqrt(self.condition.frame_noise_dn**2 + 0.5 * np.clip(img, 0, None))
-        noisy = img + rng.normal(0, 1, img.shape) * sigma
+        noisy = img + rng.normal(0, 1, img.shape) * self._noise_sigma(img)
         return np.clip(noisy, 0, 255).astype(np.uint8)
 
     def aps_frames(self) -> Iterator[tuple[int, np.ndarray]]:
@@ -196,7 +198,7 @@ class Traversal:
         for k in range(0, len(m.t_us), every):
             img = self.town.render(float(m.s[k]), float(m.lateral[k]), float(m.yaw[k]), self.condition, rng,
                                    camera=camera)
-            sigma = np.sqrt(self.condition.frame_noise_dn**2 + 0.5 * np.clip(img, 0, None))
+            sigma = self._noise_sigma(img)
             rgb = img[:, :, None] * tint + rng.normal(0, 1, (*img.shape, 3)).astype(np.float32) * sigma[:, :, None]
             yield int(m.t_us[k]), np.clip(rgb, 0, 255).astype(np.uint8)
 

@@ -31,8 +31,8 @@ WIDTH, HEIGHT = 346, 260
 TEX_M = 0.1  # facade and road texture resolution (m per texel)
 FACADE_H_M = 16.0  # texture height of the facades
 SKY_ALBEDO = -1.0  # marker in the facade texture for "above the roof line"
-MIP_LEVELS = 6
-LAMP_SPACING_M, LAMP_HEIGHT_M = 25.0, 6.0  # texture pyramid: a texel stays about one pixel wide out to ~400 m
+MIP_LEVELS = 6  # texture pyramid: a texel stays about one pixel wide out to ~400 m
+LAMP_SPACING_M, LAMP_HEIGHT_M = 25.0, 6.0  # street lamps along both kerbs
 
 
 # ------------------------------------------------------------------------------------------------

@@ -137,7 +137,12 @@ def sequence_scores(enhanced: np.ndarray, db_t: np.ndarray, db_group: np.ndarray
     n_db, n_q = enhanced.shape
     scores = np.empty((n_q, n_db), np.float32)
     velocities = config.velocities()
-    db_starts = {g: np.flatnonzero(db_group == g) for g in np.unique(db_group)}
+    groups = []  # per database recording: its rows, times, time range and the slack allowed past its ends
+    for g in np.unique(db_group):
+        rows = np.flatnonzero(db_group == g)
+        t = db_t[rows]
+        slack = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
+        groups.append((rows, t, t[0] - slack, t[-1] + slack))
     half = config.sequence_length // 2
     for q_g in np.unique(q_group):
         cols = np.flatnonzero(q_group == q_g)
@@ -149,15 +154,12 @@ def sequence_scores(enhanced: np.ndarray, db_t: np.ndarray, db_group: np.ndarray
             offsets = q_t[window] - q_t[q]  # (L,) seconds relative to the query
             best = np.full(n_db, np.inf)
             neutral = np.median(enhanced[:, window], axis=0)  # (L,)
-            for rows in db_starts.values():
-                t = db_t[rows]
-                local = enhanced[rows][:, window]  # (n_g, L)
-                t_min, t_max = t[0], t[-1]
-                slack = np.median(np.diff(t)) if len(t) > 1 else 0.0
+            for rows, t, t_lo, t_hi in groups:
+                local = enhanced[np.ix_(rows, window)]  # (n_g, L): only the window's columns
                 for v in velocities:
                     targets = t[:, None] + v * offsets[None, :]  # (n_g, L)
                     idx = time_lookup(t, targets)
-                    valid = (targets >= t_min - slack) & (targets <= t_max + slack)
+                    valid = (targets >= t_lo) & (targets <= t_hi)
                     values = np.take_along_axis(local, idx, axis=0)
                     # a trajectory leaving the recording gets the column's typical value there: dropping those
                     # terms instead lets a candidate at a recording's end win on one or two lucky terms
