@@ -11,12 +11,13 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from evprep.counts import format_counts
+from evprep.codecs import DEFAULT_CODEC
 from evprep.errors import SourceError
 from evprep.events import MonotonicGuard
 from evprep.geo import path_length
-from evprep.recording import DEFAULT_CODEC, RecordingWriter
+from evprep.recording import RecordingWriter
 from evprep.sources.base import Source
+from evprep.summary import format_counts
 
 FRAME_BATCH = 32
 HINT_MARGIN_US = 60_000_000

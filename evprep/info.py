@@ -7,9 +7,9 @@ import json
 from pathlib import Path
 from typing import Any
 
-from evprep.counts import format_counts
 from evprep.geo import path_length
 from evprep.recording import Recording
+from evprep.summary import format_counts
 
 
 def recording_summary(path: Path) -> dict[str, Any]:

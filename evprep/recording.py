@@ -23,16 +23,16 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import h5py
-import hdf5plugin
+import hdf5plugin  # noqa: F401  (registers the Blosc filters for reading)
 import numpy as np
 
 from evprep import __version__
 from evprep.atomic import PartialFileWriter
+from evprep.codecs import CODECS, DEFAULT_CODEC
 from evprep.errors import EvprepError, FormatError
 from evprep.events import EventChunk, MsIndexBuilder
 from evprep.geo import LOCAL_CRS, PoseTrack
@@ -40,44 +40,6 @@ from evprep.geo import LOCAL_CRS, PoseTrack
 FORMAT_NAME = "evprep.recording"
 FORMAT_VERSION = 1
 EVENT_CHUNK_ELEMENTS = 1 << 18  # HDF5 chunk of the event datasets: 256 Ki events (≈ 0.5–2 MB per array)
-
-
-@dataclass(frozen=True)
-class Codec:
-    """An HDF5 filter choice for the event and frame datasets."""
-
-    name: str
-    needs_hdf5plugin: bool
-
-    def dataset_kwargs(self) -> dict[str, Any]:
-        if self.name == "none":
-            return {}
-        if self.name == "lzf":
-            return {"compression": "lzf", "shuffle": True}
-        if self.name.startswith("gzip-"):
-            return {"compression": "gzip", "compression_opts": int(self.name.split("-")[1]), "shuffle": True}
-        if self.name.startswith("blosc-"):
-            # Levels and bit-shuffle picked by pipelines/bench/bench_mvsec.py: bit-shuffle packs the
-            # slowly varying x/y/t columns tighter than byte-shuffle and is faster too.
-            cname = self.name.split("-", 1)[1]
-            level = {"lz4": 3, "zstd": 1}[cname]
-            return dict(hdf5plugin.Blosc(cname=cname, clevel=level, shuffle=hdf5plugin.Blosc.BITSHUFFLE))
-        raise ValueError(self.name)
-
-
-CODECS: dict[str, Codec] = {
-    c.name: c
-    for c in (
-        Codec("none", False),
-        Codec("lzf", False),
-        Codec("gzip-1", False),
-        Codec("gzip-4", False),
-        Codec("blosc-lz4", True),
-        Codec("blosc-zstd", True),
-    )
-}
-#: Chosen by pipelines/bench/bench_compression.py (see the README's performance table).
-DEFAULT_CODEC = "blosc-lz4"
 
 
 class RecordingWriter(PartialFileWriter):

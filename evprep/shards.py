@@ -19,8 +19,6 @@ written in the same order give byte-identical files (no timestamps are stored), 
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -33,20 +31,16 @@ import numpy as np
 import pandas as pd
 
 from evprep import __version__
-from evprep.atomic import atomic_path, write_text_atomic
+from evprep.atomic import atomic_path
+from evprep.codecs import CODECS
 from evprep.errors import ShardError
-from evprep.recording import CODECS
+from evprep.manifest import FORMAT_VERSION, THRESHOLD_KEYS, check_shards, read_manifest, sha256_file
 
 SHARD_FORMAT = "evprep.shard"
-MANIFEST_FORMAT = "evprep.shards"
-FORMAT_VERSION = 1
-MANIFEST_NAME = "manifest.json"
-SPLITS = ("train", "test")
 #: Chosen by pipelines/bench/bench_split.py: random bin reads are the trainer's hot path (docs/split.md).
 DEFAULT_SHARD_CODEC = "none"
 SHARD_EVENT_CHUNK = 1 << 16
 BYTES_PER_EVENT = 7  # x, y: 2 + 2, t: 4, p: 1 (uncompressed)
-THRESHOLD_KEYS = ("lambda_m", "delta_m", "phi_m", "random_negatives", "hard_negatives")
 
 
 class BinData(NamedTuple):
@@ -75,14 +69,6 @@ class ShardInfo:
     def to_dict(self) -> dict[str, Any]:
         return {"path": self.path, "split": self.split, "sha256": self.sha256, "bins": self.bins,
                 "events": self.events, "bytes": self.bytes}
-
-
-def sha256_file(path: str | os.PathLike[str], block: int = 1 << 22) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while chunk := fh.read(block):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def shard_name(split: str, index: int) -> str:
@@ -223,79 +209,6 @@ class ShardWriter:
                 h5.create_group("frames").create_dataset(
                     "image", data=images, track_times=False,
                     chunks=(1, height, width) if n else None, **(kw if n else {}))
-
-
-# -- the manifest -----------------------------------------------------------------------------------
-
-
-def write_manifest(directory: Path, manifest: dict[str, Any]) -> Path:
-    """Write ``manifest.json`` atomically (temporary name, fsync, rename): the dataset's commit point."""
-    text = json.dumps(manifest, indent=2, sort_keys=False, allow_nan=False)
-    return write_text_atomic(directory / MANIFEST_NAME, text + "\n", fsync=True)
-
-
-def read_manifest(directory: str | os.PathLike[str]) -> dict[str, Any]:
-    directory = Path(directory)
-    path = directory / MANIFEST_NAME
-    if not directory.is_dir():
-        raise ShardError("no such shard directory", path=directory)
-    if not path.is_file():
-        raise ShardError("no manifest.json: not a complete shard directory (write one with evprep split)",
-                         path=directory)
-    try:
-        manifest = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ShardError(f"not valid JSON ({err})", path=path) from None
-    if not isinstance(manifest, dict) or manifest.get("format") != MANIFEST_FORMAT:
-        fmt = manifest.get("format") if isinstance(manifest, dict) else None
-        raise ShardError(f"not an evprep shard manifest (format is {fmt!r}, expected {MANIFEST_FORMAT!r})",
-                         path=path)
-    version = manifest.get("format_version")
-    if not isinstance(version, int) or version > FORMAT_VERSION:
-        raise ShardError(f"manifest format version {version!r} is not supported by this evprep "
-                         f"(reads up to {FORMAT_VERSION})", path=path)
-    for key in ("shards", "thresholds", "sensor_size", "crs"):
-        if key not in manifest:
-            raise ShardError(f"manifest has no {key!r}", path=path)
-    shards = manifest["shards"]
-    if not isinstance(shards, list) or not all(
-        isinstance(s, dict) and {"path", "sha256", "bins", "split"} <= set(s) for s in shards
-    ):
-        raise ShardError("'shards' must be a list of entries with path, split, sha256 and bins", path=path)
-    missing = [k for k in THRESHOLD_KEYS if k not in manifest["thresholds"]]
-    if missing:
-        raise ShardError(f"thresholds lack {', '.join(missing)}", path=path)
-    return manifest
-
-
-def check_shards(directory: str | os.PathLike[str], manifest: dict[str, Any]) -> list[str]:
-    """Re-hash every shard; returns one line per problem (missing, size or sha256 differs), empty if all match."""
-    directory = Path(directory)
-    problems: list[str] = []
-    for entry in manifest["shards"]:
-        path = directory / entry["path"]
-        if not path.is_file():
-            problems.append(f"{entry['path']}: missing")
-            continue
-        if "bytes" in entry and path.stat().st_size != entry["bytes"]:
-            problems.append(f"{entry['path']}: size {path.stat().st_size} bytes, manifest says {entry['bytes']}")
-            continue
-        digest = sha256_file(path)
-        if digest != entry["sha256"]:
-            problems.append(f"{entry['path']}: sha256 {digest[:12]}… differs from the manifest's "
-                            f"{entry['sha256'][:12]}…")
-    return problems
-
-
-def unlisted_shards(directory: str | os.PathLike[str], manifest: dict[str, Any]) -> list[str]:
-    """Shard files (and leftover ``.partial`` files) in the split folders that the manifest does not list."""
-    directory = Path(directory)
-    listed = {entry["path"] for entry in manifest["shards"]}
-    found = []
-    for split in SPLITS:
-        if (directory / split).is_dir():
-            found += [f"{split}/{p.name}" for p in sorted((directory / split).iterdir()) if p.is_file()]
-    return [name for name in found if name not in listed]
 
 
 # -- reading ----------------------------------------------------------------------------------------

@@ -9,7 +9,7 @@ from typing import Any
 
 import click
 
-from evprep.cli_common import ErrorReportingGroup, quiet_option
+from evprep.cli.common import ErrorReportingGroup, quiet_option
 from evvpr import __version__
 
 

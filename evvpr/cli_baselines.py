@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from evprep.cli_common import ErrorReportingGroup, quiet_option
+from evprep.cli.common import ErrorReportingGroup, quiet_option
 
 
 def _size(text: str) -> tuple[int, int]:

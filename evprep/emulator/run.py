@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from evprep.counts import format_counts
+from evprep.codecs import DEFAULT_CODEC
 from evprep.emulator.interpolate import InterpolationConfig
 from evprep.emulator.params import DvsParams
 from evprep.emulator.pipeline import Emulation, prepare_frame
@@ -20,7 +20,8 @@ from evprep.emulator.v2e_text import V2eTextWriter
 from evprep.errors import EvprepError
 from evprep.events import EventChunk
 from evprep.geo import PoseTrack
-from evprep.recording import DEFAULT_CODEC, RecordingWriter
+from evprep.recording import RecordingWriter
+from evprep.summary import format_counts
 
 OUTPUT_FORMATS = ("recording", "v2e", "v2e-text")
 #: Events are buffered up to this many before an HDF5 append (one append per frame is slow).

@@ -21,9 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
+from evprep.codecs import CODECS
 from evprep.events import EventChunk
 from evprep.geo import track_from_local
-from evprep.recording import CODECS, RecordingWriter
+from evprep.recording import RecordingWriter
 from evprep.sources.rosbag import EventArrayStream, open_bag
 from evprep.sources.rosmsgs import EVENT_ARRAY
 from evprep.synth.mvsec_writer import (

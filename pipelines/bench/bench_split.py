@@ -22,11 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
+from evprep.codecs import DEFAULT_CODEC
 from evprep.events import EventChunk
 from evprep.geo import track_from_local
-from evprep.recording import DEFAULT_CODEC, Recording, RecordingWriter
-from evprep.shards import ShardSet, ShardWriter, write_manifest
-from evprep.split import TEST, apply_buffer, cell_keys, choose_test_cells, split_bins
+from evprep.manifest import write_manifest
+from evprep.recording import Recording, RecordingWriter
+from evprep.shards import ShardSet, ShardWriter
+from evprep.split.geometry import TEST, apply_buffer, cell_keys, choose_test_cells, split_bins
 
 
 def street_drive(n: int, seed: int = 0) -> np.ndarray:

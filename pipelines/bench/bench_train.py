@@ -43,7 +43,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         shard_dir = args.shards
         if shard_dir is None:
-            from evprep.synth.dataset import make_tiny_dataset
+            from evprep.synth.tiny import make_tiny_dataset
 
             shard_dir = make_tiny_dataset(Path(tmp), frames=False)
         run(args, shard_dir)

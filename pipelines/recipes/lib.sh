@@ -1,7 +1,7 @@
 # Shared by the experiment recipes (sourced, not run). Every recipe takes
 #   RECIPE.sh DATA_ROOT [OUT]     the real dataset (the paper's settings: pipelines/<dataset>.toml + event_vpr.toml)
 #   RECIPE.sh --sample [OUT]      the synthetic sample (`evprep synth --preset small`, pipelines/recipes/sample.toml)
-#   RECIPE.sh --tiny [OUT]        the tiny CI size (evprep.synth.dataset.make_tiny_dataset, a few training steps)
+#   RECIPE.sh --tiny [OUT]        the tiny CI size (evprep.synth.tiny.make_tiny_dataset, a few training steps)
 # Environment: DEVICE (cpu|cuda, default cpu), SYNTH_PRESET (default small), JOBS (synth processes, default 2),
 # PREPARED_SHARDS (the MVSEC recipes and ablations: use this shard directory instead of preparing one),
 # TRAIN_OVERRIDES (space-separated section.key=value added to every training, e.g. "train.epochs=1").
@@ -84,7 +84,7 @@ synth_sample() {
 # tiny_shards DIR: the tiny synthetic shard directory DIR/shards (2 traversals trav0, trav1; 64×48)
 tiny_shards() {
   if [ ! -f "$1/shards/manifest.json" ]; then
-    python -c "import sys; from pathlib import Path; from evprep.synth.dataset import make_tiny_dataset; \
+    python -c "import sys; from pathlib import Path; from evprep.synth.tiny import make_tiny_dataset; \
 make_tiny_dataset(Path(sys.argv[1]))" "$1"
   fi
 }

@@ -22,8 +22,8 @@ SHARDS="$OUT/shards"
 if [ "$MODE" = tiny ]; then
   # another tiny world (seed 1) stands in for the other dataset
   if [ ! -f "$SHARDS/manifest.json" ]; then
-    python -c "import sys; from pathlib import Path; from evprep.synth.dataset import make_tiny_dataset, tiny_config; \
-from evprep.dataset import build_split; from dataclasses import replace; \
+    python -c "import sys; from pathlib import Path; from evprep.synth.tiny import make_tiny_dataset, tiny_config; \
+from evprep.split.pipeline import build_split; from dataclasses import replace; \
 d = make_tiny_dataset(Path(sys.argv[1]) / 'world1', seed=1); \
 build_split(sorted((d.parent / 'recordings').glob('*.h5')), Path(sys.argv[1]) / 'shards', \
 replace(tiny_config(seed=1), test_fraction=1.0, phi_m=60.0), overwrite=True, progress=False)" "$OUT"

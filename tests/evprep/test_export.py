@@ -19,7 +19,7 @@ from evprep.shards import ShardSet
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from evprep.synth.dataset import make_tiny_dataset
+    from evprep.synth.tiny import make_tiny_dataset
 
     return make_tiny_dataset(tmp_path_factory.mktemp("tiny"), seed=0, frames=True)
 

@@ -5,10 +5,11 @@ import numpy as np
 import pytest
 
 from evprep.atomic import partial_path
+from evprep.codecs import CODECS
 from evprep.errors import EvprepError, FormatError
 from evprep.events import EventChunk, ms_to_idx
 from evprep.geo import track_from_wgs84
-from evprep.recording import CODECS, FORMAT_NAME, Recording, RecordingWriter
+from evprep.recording import FORMAT_NAME, Recording, RecordingWriter
 
 T0 = 1_600_000_000_000_500
 

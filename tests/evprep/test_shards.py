@@ -14,18 +14,11 @@ import pandas as pd
 import pytest
 
 from evprep import shards as shards_mod
-from evprep.dataset import build_split
 from evprep.errors import ShardError
-from evprep.shards import (
-    BinData,
-    ShardSet,
-    ShardWriter,
-    check_shards,
-    sha256_file,
-    shard_groups,
-    write_manifest,
-)
-from evprep.synth.dataset import make_tiny_dataset, tiny_config
+from evprep.manifest import check_shards, sha256_file, write_manifest
+from evprep.shards import BinData, ShardSet, ShardWriter, shard_groups
+from evprep.split.pipeline import build_split
+from evprep.synth.tiny import make_tiny_dataset, tiny_config
 
 
 @pytest.fixture(scope="module")

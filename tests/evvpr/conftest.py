@@ -15,7 +15,7 @@ except ImportError:  # the trainer's dependencies are the `train` extra: without
 @pytest.fixture(scope="session")
 def tiny_shards(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """evprep's tiny synthetic dataset (2 traversals, 64×48 sensor, ~475 bins, frames)."""
-    from evprep.synth.dataset import make_tiny_dataset
+    from evprep.synth.tiny import make_tiny_dataset
 
     return make_tiny_dataset(tmp_path_factory.mktemp("tiny"), seed=0, frames=True)
 

@@ -66,7 +66,7 @@ def test_shard_dataset_in_dataloader_workers(tiny_shards):
 
 
 def test_frames_requested_but_absent(tmp_path):
-    from evprep.synth.dataset import make_tiny_dataset
+    from evprep.synth.tiny import make_tiny_dataset
 
     pytest.importorskip("h5py")
     shards = ShardSet(make_tiny_dataset(tmp_path, frames=False))

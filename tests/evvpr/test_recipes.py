@@ -36,7 +36,7 @@ def test_recipe_is_valid_bash_and_checks_its_root(name: str, tmp_path: Path):
 def test_ablations_at_tiny_size(tmp_path: Path):
     """Both ablation recipes with --tiny on one small tiny dataset: every representation / backbone is
     trained and evaluated, and the tables and charts are written."""
-    from evprep.synth.dataset import make_tiny_dataset
+    from evprep.synth.tiny import make_tiny_dataset
 
     shards = make_tiny_dataset(tmp_path / "tiny", laps=0.5)
     env = _env(PREPARED_SHARDS=str(shards))

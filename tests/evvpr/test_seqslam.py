@@ -129,7 +129,7 @@ def test_seqslam_command(tiny_shards: Path, tmp_path: Path):
 
 
 def test_seqslam_refusals(tmp_path: Path):
-    from evprep.synth.dataset import make_tiny_dataset
+    from evprep.synth.tiny import make_tiny_dataset
 
     no_frames = make_tiny_dataset(tmp_path / "nf", frames=False)
     runner = CliRunner()

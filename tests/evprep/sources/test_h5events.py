@@ -207,7 +207,7 @@ def test_cli_convert_h5(tmp_path):
 
 
 def test_sensor_size_parsing_is_a_config_error():
-    from evprep.cli_sources import _parse_size
+    from evprep.cli.convert import _parse_size
 
     assert _parse_size("346x260") == (346, 260)
     with pytest.raises(ConfigError):

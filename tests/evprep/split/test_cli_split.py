@@ -14,9 +14,9 @@ from click.testing import CliRunner
 from evprep.cli import main
 from evprep.geo import track_from_local
 from evprep.recording import RecordingWriter
-from evprep.split_config import FIELD_NAMES
-from evprep.synth.dataset import write_straight_drive
-from tests.evprep.split_fixtures import write_hand_made
+from evprep.split.config import FIELD_NAMES
+from evprep.synth.tiny import write_straight_drive
+from tests.evprep.split.fixtures import write_hand_made
 
 # The hand-made case (split_fixtures.py) with seed 1 puts cell 0 (road metres 5..95) into the test split.
 HAND_FLAGS = ["--window", "time:1s", "--min-events", "10", "--cell", "100", "--test-fraction", "0.25",
@@ -279,16 +279,16 @@ def test_every_command_has_help() -> None:
 
 @pytest.mark.parametrize("name", ["mvsec", "ddd17", "robotcar"])
 def test_pipeline_configs_load(name: str) -> None:
-    from evprep.split_config import build_config
+    from evprep.split.config import build_config
 
-    cfg = build_config(Path(__file__).parents[2] / "pipelines" / f"{name}.toml")
+    cfg = build_config(Path(__file__).parents[3] / "pipelines" / f"{name}.toml")
     assert (cfg.lambda_m, cfg.delta_m, cfg.hard_negatives) == (10.0, 25.0, 10)
     assert cfg.phi_m == (60.0 if name == "ddd17" else 20.0)
     assert cfg.test_fraction == (1.0 if name == "ddd17" else 0.2)
 
 
 def test_a_config_file_shared_with_the_trainer(tmp_path: Path) -> None:
-    from evprep.split_config import build_config
+    from evprep.split.config import build_config
 
     shared = tmp_path / "shared.toml"
     shared.write_text('cell_m = 50.0\n\n[model]\nbackbone = "resnet34"\n')

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from evprep.cli_common import ErrorReportingGroup, overwrite_option, quiet_option
+from evprep.cli.common import ErrorReportingGroup, overwrite_option, quiet_option
 
 
 @click.group("export", cls=ErrorReportingGroup)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from evprep.cli_common import overwrite_option, quiet_option
+from evprep.cli.common import overwrite_option, quiet_option
 from evprep.errors import ConfigError, ShardError
 
 shard_dir_argument = click.argument("directory", type=click.Path(path_type=Path))
@@ -19,7 +19,7 @@ def _seconds(value: str | None) -> float | None:
         return None
     if re.fullmatch(r"\s*[0-9]*\.?[0-9]+\s*", value):
         return float(value)
-    from evprep.split_config import parse_duration_us
+    from evprep.split.config import parse_duration_us
 
     return parse_duration_us(value, what="--max-gps-gap") / 1e6
 
@@ -28,7 +28,7 @@ def echo_shard_dir_info(directory: Path, as_json: bool) -> None:
     """``evprep info DIR`` for a shard directory (the manifest's summary; checksums are verify's job)."""
     import json
 
-    from evprep.stats import format_shard_dir_summary, shard_dir_summary
+    from evprep.split.stats import format_shard_dir_summary, shard_dir_summary
 
     summary = shard_dir_summary(directory)
     if as_json:
@@ -78,8 +78,8 @@ def split_cmd(
     overwrite: bool, quiet: bool,
 ) -> None:
     """Bin recordings, split them into geographically separate train/test sets, write shards."""
-    from evprep.dataset import build_split
-    from evprep.split_config import build_config
+    from evprep.split.config import build_config
+    from evprep.split.pipeline import build_split
 
     if not recordings:
         raise ConfigError("no recordings given: pass one or more recording files (.h5)")
@@ -102,7 +102,7 @@ def stats_cmd(directory: Path, output: Path | None) -> None:
     """Split statistics per recording (the paper's table columns) and an `all` row."""
     import pandas as pd
 
-    from evprep.stats import shard_stats, write_stats
+    from evprep.split.stats import shard_stats, write_stats
 
     table = shard_stats(directory)
     with pd.option_context("display.max_columns", None, "display.width", 200):
@@ -116,7 +116,7 @@ def stats_cmd(directory: Path, output: Path | None) -> None:
 @shard_dir_argument
 def verify_cmd(directory: Path) -> None:
     """Re-check every shard's size and sha256 against the manifest; exit 1 on any mismatch."""
-    from evprep.shards import check_shards, read_manifest, unlisted_shards
+    from evprep.manifest import check_shards, read_manifest, unlisted_shards
 
     manifest = read_manifest(directory)
     problems = check_shards(directory, manifest)
@@ -139,6 +139,6 @@ def verify_cmd(directory: Path) -> None:
               help="Image to write (e.g. split.png).")
 def plot_cmd(directory: Path, output: Path) -> None:
     """Map of the bins coloured by split and role, with the cells; one marker per recording."""
-    from evprep.plots import plot_shard_dir
+    from evprep.split.plots import plot_shard_dir
 
     click.echo(f"wrote {plot_shard_dir(directory, output)}")

@@ -21,7 +21,7 @@ import numpy as np
 
 from evprep.geo import LOCAL_CRS, PoseTrack, interpolate_positions, segment_lengths, unproject_to_wgs84
 from evprep.recording import Recording
-from evprep.split_config import SplitConfig, Stride, Window
+from evprep.split.config import SplitConfig, Stride, Window
 
 #: Speed is measured over this span around the bin centre: long enough to average out GPS noise.
 SPEED_HALF_SPAN_US = 1_000_000

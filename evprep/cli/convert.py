@@ -1,4 +1,4 @@
-"""``evprep convert ddd17 | brisbane | h5``: the other raw sources (registered in :mod:`evprep.cli`)."""
+"""``evprep convert mvsec | ddd17 | brisbane | h5``: one command per raw source (registered in :mod:`evprep.cli`)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from evprep.cli_common import (
+from evprep.cli.common import (
     compression_option,
     existing_file,
     frames_option,
@@ -19,6 +19,43 @@ from evprep.errors import ConfigError
 
 def _echo_summary(summary: object) -> None:
     for line in summary.lines():  # type: ignore[attr-defined]
+        click.echo(line)
+
+
+@click.command("mvsec")
+@click.argument("data", type=click.Path(path_type=Path))
+@click.option("--gt", type=click.Path(path_type=Path), help="The matching <seq>_gt.bag / _gt.hdf5.")
+@output_option("Recording file to write (.h5).")
+@click.option("--camera", type=click.Choice(["left", "right"]), default="left", show_default=True)
+@frames_option
+@click.option("--events-topic", help="Default /davis/<camera>/events.")
+@click.option("--image-topic", help="Default /davis/<camera>/image_raw.")
+@click.option("--gps-topic", help="Default /gps/fix.")
+@click.option("--pose-topic", help="Default /davis/left/pose (used when there is no GPS).")
+@compression_option
+@overwrite_option
+@quiet_option
+def convert_mvsec(
+    data: Path, gt: Path | None, output: Path, camera: str, frames: bool, events_topic: str | None,
+    image_topic: str | None, gps_topic: str | None, pose_topic: str | None, compression: str,
+    overwrite: bool, quiet: bool,
+) -> None:
+    """Convert an MVSEC <seq>_data.bag (or .hdf5) with its _gt file."""
+    from evprep.convert import convert as run_convert
+    from evprep.sources.mvsec import open_mvsec
+
+    existing_file(data, ".bag or .hdf5 file")
+    if gt is not None:
+        existing_file(gt, ".bag or .hdf5 file")
+    source = open_mvsec(data, gt, camera=camera, events_topic=events_topic, image_topic=image_topic,
+                        gps_topic=gps_topic, pose_topic=pose_topic)
+    try:
+        files = [data] + ([gt] if gt else [])
+        summary = run_convert(source, output, frames=frames, codec=compression, overwrite=overwrite,
+                              progress=not quiet, source_files=files)
+    finally:
+        source.close()
+    for line in summary.lines():
         click.echo(line)
 
 

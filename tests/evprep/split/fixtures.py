@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from evprep.synth.dataset import write_straight_drive
+from evprep.synth.tiny import write_straight_drive
 
 CONFIG = {"window": "time:1s", "min_events": 10, "cell_m": 100.0, "test_fraction": 0.25, "buffer_m": 25.0,
           "queries": "b", "lambda_m": 12.0, "delta_m": 25.0, "phi_m": 20.0, "random_negatives": 300,

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from evprep.binning import DROP_REASONS
+from evprep.split.binning import DROP_REASONS
 
 PAPER_COLUMNS = ("total", "db_train", "q_train", "db_test", "q_test", "random_negatives", "hard_negatives")
 COLUMNS = (
@@ -99,7 +99,7 @@ def write_stats(table: pd.DataFrame, path: str | os.PathLike[str]) -> Path:
 
 def shard_dir_summary(directory: str | os.PathLike[str]) -> dict[str, Any]:
     """What ``evprep info DIR`` shows for a shard directory (from the manifest only: fast, no hashing)."""
-    from evprep.shards import read_manifest
+    from evprep.manifest import read_manifest
 
     m = read_manifest(directory)
     c = m.get("counts", {})

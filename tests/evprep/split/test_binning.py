@@ -7,7 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from evprep.binning import (
+from evprep.geo import PoseTrack
+from evprep.recording import Recording
+from evprep.split.binning import (
     bin_recording,
     count_before,
     distance_anchors,
@@ -16,10 +18,8 @@ from evprep.binning import (
     time_anchors,
     values_at,
 )
-from evprep.geo import PoseTrack
-from evprep.recording import Recording
-from evprep.split_config import build_config
-from evprep.synth.dataset import ORIGIN_E, T0_US, write_straight_drive
+from evprep.split.config import build_config
+from evprep.synth.tiny import ORIGIN_E, T0_US, write_straight_drive
 
 
 def _blocks(t: np.ndarray, size: int):

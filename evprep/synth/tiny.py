@@ -1,7 +1,7 @@
 """A tiny, valid shard directory in a few seconds: for the trainer's tests and for trying the tools.
 
 Several traversals of one closed route are written as recording files with :class:`RecordingWriter`
-and split with :func:`evprep.dataset.build_split`. The scene is a row of vertical stripes fixed to the
+and split with :func:`evprep.split.pipeline.build_split`. The scene is a row of vertical stripes fixed to the
 route (positions, heights and polarities drawn from the route seed), seen by a sideways camera: the
 same place gives similar events on every traversal, different places give different ones, so a model
 can actually learn something from it. GPS (10 Hz, UTM 18N around West Philadelphia, ~0.5 m noise),
@@ -17,7 +17,7 @@ import numpy as np
 
 from evprep.geo import track_from_wgs84, unproject_to_wgs84
 from evprep.recording import RecordingWriter
-from evprep.split_config import SplitConfig
+from evprep.split.config import SplitConfig
 
 CRS = "EPSG:32618"
 ORIGIN_E, ORIGIN_N = 483_497.0, 4_422_470.0
@@ -133,7 +133,7 @@ def make_tiny_dataset(
     Defaults: 2 traversals of a 300 m loop, 100 ms bins → about 600 bins, about 1,200 events per bin,
     train and test splits with database bins and queries (most with positives), several shards per split.
     """
-    from evprep.dataset import build_split
+    from evprep.split.pipeline import build_split
 
     route = route or TinyRoute()
     directory = Path(directory)
@@ -148,7 +148,7 @@ def make_tiny_dataset(
 
 def tiny_config(*, seed: int = 0, frames: bool = True) -> SplitConfig:
     """The split settings of :func:`make_tiny_dataset` (small cells for a 300 m loop, small shards)."""
-    from evprep.split_config import build_config
+    from evprep.split.config import build_config
 
     return build_config(
         window="time:100ms", min_events=10, cell_m=30.0, test_fraction=0.3, lambda_m=10.0, delta_m=25.0, phi_m=20.0,

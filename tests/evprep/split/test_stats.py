@@ -1,4 +1,4 @@
-"""The statistics table on the hand-made case whose counts are known (tests/evprep/split_fixtures.py)."""
+"""The statistics table on the hand-made case whose counts are known (tests/evprep/split/fixtures.py)."""
 
 from __future__ import annotations
 
@@ -8,13 +8,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from evprep.dataset import build_split
 from evprep.errors import SplitError
 from evprep.shards import ShardSet
-from evprep.split_config import build_config
-from evprep.stats import COLUMNS, PAPER_COLUMNS, shard_stats, stats_from_parts
-from evprep.synth.dataset import ORIGIN_E, ORIGIN_N
-from tests.evprep.split_fixtures import CONFIG, EXPECTED, write_hand_made
+from evprep.split.config import build_config
+from evprep.split.pipeline import build_split
+from evprep.split.stats import COLUMNS, PAPER_COLUMNS, shard_stats, stats_from_parts
+from evprep.synth.tiny import ORIGIN_E, ORIGIN_N
+from tests.evprep.split.fixtures import CONFIG, EXPECTED, write_hand_made
 
 KEYS = ("db_train", "q_train", "db_test", "q_test", "buffer_removed", "q_train_without_positive",
         "q_test_without_positive")

@@ -204,7 +204,7 @@ def validate(cfg: SplitConfig) -> SplitConfig:
         )
     if cfg.shard_bins < 1 or not cfg.shard_mb > 0:
         raise ConfigError("shard_bins and shard_mb must be positive")
-    from evprep.recording import CODECS
+    from evprep.codecs import CODECS
 
     if cfg.shard_codec not in CODECS:
         raise ConfigError(f"shard_codec {cfg.shard_codec!r}: choose one of {', '.join(CODECS)}")

@@ -8,8 +8,8 @@ from typing import Any, TypeVar
 
 import click
 
+from evprep.codecs import CODECS, DEFAULT_CODEC
 from evprep.errors import EvprepError
-from evprep.recording import CODECS, DEFAULT_CODEC
 
 F = TypeVar("F", bound=Callable[..., Any])
 

@@ -21,25 +21,15 @@ import pandas as pd
 from tqdm import tqdm
 
 from evprep import __version__
-from evprep.binning import DROP_REASONS, RecordingBins, bin_recording
 from evprep.errors import ConfigError, EvprepError, SplitError
 from evprep.events import EventChunk
 from evprep.geo import LOCAL_CRS, PoseTrack, path_length, project_wgs84
+from evprep.manifest import FORMAT_VERSION, MANIFEST_FORMAT, MANIFEST_NAME, SPLITS, sha256_file, write_manifest
 from evprep.recording import Recording
-from evprep.shards import (
-    FORMAT_VERSION,
-    MANIFEST_FORMAT,
-    MANIFEST_NAME,
-    SPLITS,
-    ShardInfo,
-    ShardWriter,
-    sha256_file,
-    shard_groups,
-    shard_name,
-    write_manifest,
-)
-from evprep.split import QUERY, REMOVED, TEST, TRAIN, recordings_matching, split_bins
-from evprep.split_config import SplitConfig
+from evprep.shards import ShardInfo, ShardWriter, shard_groups, shard_name
+from evprep.split.binning import DROP_REASONS, RecordingBins, bin_recording
+from evprep.split.config import SplitConfig
+from evprep.split.geometry import QUERY, REMOVED, TEST, TRAIN, recordings_matching, split_bins
 
 OUTPUT_ENTRIES = (MANIFEST_NAME, "stats.csv", "train", "test", "split.png")
 
@@ -207,7 +197,7 @@ def _build(recs: list[Recording], output: Path, cfg: SplitConfig, *, overwrite: 
     kept["id"] = np.arange(len(kept), dtype=np.int64)
     shards = _write_shards(recs, kept, output, cfg, sensor_size, use_frames, progress)
 
-    from evprep.stats import stats_from_parts, write_stats
+    from evprep.split.stats import stats_from_parts, write_stats
 
     per_rec = _recording_facts(recs, tracks, all_bins, table)
     manifest = {

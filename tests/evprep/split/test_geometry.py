@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from evprep.errors import SplitError
-from evprep.split import (
+from evprep.split.geometry import (
     DATABASE,
     QUERY,
     REMOVED,

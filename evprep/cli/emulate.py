@@ -8,7 +8,7 @@ from typing import Any, TypeVar
 
 import click
 
-from evprep.cli_common import compression_option, frames_option, output_option, overwrite_option, quiet_option
+from evprep.cli.common import compression_option, frames_option, output_option, overwrite_option, quiet_option
 from evprep.emulator.interpolate import DEFAULT_MAX_UPSAMPLING, INTERPOLATIONS, InterpolationConfig
 from evprep.emulator.params import DVS_SIZES, PRESETS, DvsParams, default_params, params_from_preset
 from evprep.errors import ConfigError

@@ -7,11 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from evprep.dataset import build_split
 from evprep.recording import Recording
 from evprep.shards import ShardSet
-from evprep.split_config import build_config
-from evprep.synth.dataset import write_straight_drive
+from evprep.split.config import build_config
+from evprep.split.pipeline import build_split
+from evprep.synth.tiny import write_straight_drive
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +70,7 @@ def test_frames_are_skipped_when_a_recording_has_none(drives: list[Path], tmp_pa
 
 
 def test_manifest_records_the_resolved_config_and_inputs(drives: list[Path], tmp_path: Path) -> None:
-    from evprep.shards import sha256_file
+    from evprep.manifest import sha256_file
 
     cfg = build_config(window="time:1s", min_events=1, cell_m=100.0)
     out = build_split(drives, tmp_path / "out", cfg, progress=False).directory

@@ -1,0 +1,1 @@
+"""Stage 2: recordings → bins → geographic split → shard directory (DESIGN §5)."""
