@@ -38,6 +38,7 @@ from evprep.errors import FormatError, SourceError
 from evprep.events import EventChunk
 from evprep.geo import PoseTrack, sort_unique_times, track_from_wgs84
 from evprep.sources.base import Frame, open_h5
+from evprep.sources.caer import TS_OVERFLOW_SHIFT, decode_polarity, device_time_us
 from evprep.sources.h5vlen import DirectRows, H5pyRows
 
 SENSOR_SIZE = (346, 260)  # DAVIS346B (width, height) in every DDD17/DDD20 file
@@ -54,7 +55,6 @@ SPECIAL, POLARITY, FRAME, IMU6, IMU9 = 0, 1, 2, 3, 4
 #: eventSize and eventTSOffset of the fixed-size event types (frames depend on the frame size).
 FIXED_LAYOUT = {SPECIAL: (8, 4), POLARITY: (8, 4), IMU6: (36, 4), IMU9: (48, 4)}
 SPECIAL_TIMESTAMP_WRAP, SPECIAL_TIMESTAMP_RESET = 0, 1
-TS_OVERFLOW_SHIFT = 31
 
 #: Frame event header: info, then the four timestamps, size and position (9 × 4 bytes).
 FRAME_HEADER_DTYPE = np.dtype([
@@ -95,55 +95,6 @@ def parse_host_time(row0: np.ndarray) -> int | None:
     if not raw or not raw.isdigit():
         return None
     return int(raw)
-
-
-def decode_polarity(
-    buf: np.ndarray, number: np.ndarray, capacity: np.ndarray, base_us: np.ndarray,
-    sensor_size: tuple[int, int] = SENSOR_SIZE,
-) -> tuple[EventChunk, int, int]:
-    """Decode the polarity packets of one batch at once → (events, invalid-marked, outside the sensor).
-
-    ``buf`` holds the packets' bodies back to back (``capacity × 8`` bytes each: uint32 data, int32 timestamp),
-    ``base_us`` per packet the value added to the 31-bit device timestamp, ``(overflow << 31) + host
-    offset``. Only the first ``number`` events of each packet are real (libcaer may allocate more).
-    The 32-bit data word is read as two 16-bit halves so that x and y come out as uint16 without a
-    32-bit intermediate: x = bits 17–31 = high half >> 1; y = bits 2–16 = (low half >> 2) plus bit 0
-    of the high half as y's bit 14 — which only a y ≥ 16384 (outside every sensor) sets.
-    """
-    half = buf.view("<u2").reshape(-1, 4)  # data low, data high, ts low, ts high
-    stamp = buf.view("<i4").reshape(-1, 2)[:, 1]
-    flags = buf.reshape(-1, 8)[:, 0]  # bit 0 valid, bit 1 polarity
-    counts = number.astype(np.int64)
-    if not np.array_equal(number, capacity):
-        cap = capacity.astype(np.int64)
-        starts = np.cumsum(cap) - cap
-        idx = np.arange(len(flags), dtype=np.int64) - np.repeat(starts, cap)
-        real = idx < np.repeat(counts, cap)
-        half, stamp, flags = half[real], stamp[real], flags[real]
-    x = half[:, 1] >> 1
-    y = half[:, 0] >> 2
-    p = np.bitwise_and(flags, 2)
-    p >>= 1
-    if len(base_us) and np.all(base_us == base_us[0]):
-        t = np.add(stamp, np.int64(base_us[0]), dtype=np.int64)  # one pass: widen and shift together
-    else:
-        t = np.add(stamp, np.repeat(base_us, counts), dtype=np.int64)
-    width, height = sensor_size
-    keep = None
-    n_invalid = n_outside = 0
-    # Whole-array reductions (no temporaries) decide the common case: every event valid and inside.
-    all_valid = len(flags) == 0 or bool(np.bitwise_and.reduce(flags) & 1)
-    if not all_valid:
-        keep = (flags & 1).astype(bool)
-        n_invalid = int(len(keep) - np.count_nonzero(keep))
-    y14 = len(flags) > 0 and bool(np.bitwise_or.reduce(half[:, 1]) & 1)
-    if y14 or int(x.max(initial=0)) >= width or int(y.max(initial=0)) >= height:
-        inside = (x < width) & (y < height) & ((half[:, 1] & 1) == 0)
-        n_outside = int(np.count_nonzero(~inside if keep is None else ~inside & keep))
-        keep = inside if keep is None else keep & inside
-    if keep is not None:
-        x, y, t, p = x[keep], y[keep], t[keep], p[keep]
-    return EventChunk(x, y, t, p), n_invalid, n_outside
 
 
 class Ddd17Source:
@@ -319,8 +270,9 @@ class Ddd17Source:
         valid = np.flatnonzero(words[:, 0] & 1)
         if len(valid) == 0:
             return None
-        device = (int(hdr["ts_overflow"]) << TS_OVERFLOW_SHIFT) | int(words[valid[-1], 1])
-        return host - device
+        device = device_time_us(words[:, 1].view("<i4"), np.array([n]),
+                                np.array([int(hdr["ts_overflow"]) << TS_OVERFLOW_SHIFT]))
+        return host - int(device[valid[-1]])
 
     def _epoch_offsets(self, rows: np.ndarray) -> np.ndarray:
         """Host offset of each row's epoch (rows before the first usable epoch take its offset)."""
@@ -373,7 +325,8 @@ class Ddd17Source:
             headers = headers[keep]
             base = (headers["ts_overflow"].astype(np.int64) << TS_OVERFLOW_SHIFT) + self._epoch_offsets(
                 live[keep] + lo)
-            out, n_invalid, n_outside = decode_polarity(buf, headers["number"], headers["capacity"], base)
+            out, n_invalid, n_outside = decode_polarity(buf, headers["number"], headers["capacity"], base,
+                                                        SENSOR_SIZE)
             self._count("events_invalid", n_invalid)
             self._count("events_out_of_bounds", n_outside)
             if self.rotate180:
