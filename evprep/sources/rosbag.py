@@ -17,7 +17,8 @@ import numpy as np
 
 from evprep.errors import FormatError, SourceError
 from evprep.events import EventChunk, MonotonicGuard
-from evprep.sources.rosmsgs import EVENT_ARRAY, EVENT_ARRAY_MD5, ros1_name, typestore
+from evprep.geo import PoseTrack, sort_unique_times, track_from_wgs84
+from evprep.sources.rosmsgs import EVENT_ARRAY, EVENT_ARRAY_MD5, NAVSATFIX, ros1_name, ros2_typestore, typestore
 
 #: One packed dvs_msgs/Event: u16 x, u16 y, u32 ts.secs, u32 ts.nsecs, u8 polarity.
 RAW_EVENT_DTYPE = np.dtype([("x", "<u2"), ("y", "<u2"), ("s", "<u4"), ("ns", "<u4"), ("p", "u1")])
@@ -209,6 +210,39 @@ class EventArrayStream:
 
 def deserialize(raw: bytes | memoryview, msgtype: str) -> Any:
     return typestore().deserialize_ros1(raw, msgtype)
+
+
+def navsatfix_track(reader: Any, conns: list[Any], path: Path, topic: str, counts: dict[str, int], *,
+                    ros2: bool = False, offset_us: int = 0) -> PoseTrack:
+    """The valid fixes of a ``sensor_msgs/NavSatFix`` topic as a UTM track (header stamps, µs).
+
+    A fix is valid when its status is at least 0 (STATUS_FIX) and latitude and longitude are finite;
+    invalid and repeated-time fixes are counted in ``counts``. ``offset_us`` is added to every time.
+    """
+    t, lat, lon, alt, status = [], [], [], [], []
+    for _conn, t_ns, raw in reader.messages(connections=conns):
+        msg = deserialize_cdr(raw, NAVSATFIX) if ros2 else deserialize(raw, NAVSATFIX)
+        t.append(stamp_us(msg.header, t_ns))
+        lat.append(msg.latitude)
+        lon.append(msg.longitude)
+        alt.append(msg.altitude)
+        status.append(msg.status.status)
+    lat_a, lon_a = np.array(lat, float), np.array(lon, float)
+    valid = (np.array(status, np.int64) >= 0) & np.isfinite(lat_a) & np.isfinite(lon_a)
+    counts["gps_fixes_invalid"] = int((~valid).sum())
+    if valid.sum() < 2:
+        raise SourceError(f"{topic}: only {int(valid.sum())} of {len(valid)} fixes are valid (status >= 0, finite)",
+                          path=path)
+    times = np.array(t, np.int64)[valid] + np.int64(offset_us)
+    track = track_from_wgs84(times, lat_a[valid], lon_a[valid], np.array(alt, float)[valid])
+    track, dup = sort_unique_times(track)
+    counts["gps_fixes_duplicate_time"] = dup
+    return track
+
+
+def deserialize_cdr(raw: bytes | memoryview, msgtype: str) -> Any:
+    """A ROS2 (CDR) message of a standard type."""
+    return ros2_typestore().deserialize_cdr(raw, msgtype)
 
 
 def stamp_us(header: Any, record_ns: int) -> int:

@@ -43,6 +43,19 @@ def typestore() -> Any:
     return store
 
 
+@lru_cache(maxsize=1)
+def ros2_typestore() -> Any:
+    """The ROS2 Humble typestore plus ``dvs_msgs`` (``time`` becomes ``builtin_interfaces/Time``)."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    types = {}
+    types.update(get_types_from_msg(EVENT_MSG, "dvs_msgs/msg/Event"))
+    types.update(get_types_from_msg(EVENT_ARRAY_MSG, "dvs_msgs/msg/EventArray"))
+    store.register(types)
+    return store
+
+
 def ros1_name(msgtype: str) -> str:
     """``pkg/msg/Type`` (rosbags) → ``pkg/Type`` (how ROS1 and users write it)."""
     return msgtype.replace("/msg/", "/")
