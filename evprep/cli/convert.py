@@ -166,4 +166,45 @@ def convert_h5(file: Path, output: Path, poses: Path | None, sensor_size: str | 
     click.echo(f"  layout {source.layout}, sensor {source.sensor_size[0]}x{source.sensor_size[1]}")
 
 
-__all__ = ["convert_brisbane", "convert_ddd17", "convert_h5"]
+@click.command("rosbag")
+@click.argument("bag", type=click.Path(path_type=Path))
+@output_option("Recording file to write (.h5).")
+@click.option("--events-topic",
+              help="Default: the bag's one dvs_msgs/EventArray or event_camera_msgs/EventPacket topic.")
+@click.option("--gps-topic", help="Default: the GPS bag's one sensor_msgs/NavSatFix topic.")
+@click.option("--gps-bag", type=click.Path(path_type=Path), help="Bag with the NavSatFix GPS (default: BAG).")
+@click.option("--gps-offset", type=float, default=0.0, show_default=True, metavar="SECONDS",
+              help="Seconds added to the GPS times (to put them on the events' clock).")
+@click.option("--width", type=int, help="Sensor width (default: the messages' width field).")
+@click.option("--height", type=int, help="Sensor height (default: the messages' height field).")
+@compression_option
+@overwrite_option
+@quiet_option
+def convert_rosbag(bag: Path, output: Path, events_topic: str | None, gps_topic: str | None, gps_bag: Path | None,
+                   gps_offset: float, width: int | None, height: int | None, compression: str, overwrite: bool,
+                   quiet: bool) -> None:
+    """Convert a ROS1/ROS2 event bag (dvs_msgs, event_camera_msgs evt3/libcaer/mono) with NavSatFix GPS."""
+    from evprep.convert import convert as run_convert
+    from evprep.sources.eventbag import RosbagSource
+
+    if (width is None) != (height is None):
+        raise ConfigError("give --width and --height together")
+    if width is not None and height is not None and (width <= 0 or height <= 0):
+        raise ConfigError(f"--width and --height must be positive, got {width}x{height}")
+    size = (width, height) if width is not None and height is not None else None
+    source = RosbagSource(bag, events_topic=events_topic, gps_bag=gps_bag, gps_topic=gps_topic,
+                          gps_offset_us=round(gps_offset * 1e6), sensor_size=size, progress=not quiet)
+    try:
+        files = [bag] + ([gps_bag] if gps_bag else [])
+        summary = run_convert(source, output, frames=False, codec=compression, overwrite=overwrite,
+                              progress=not quiet, source_files=files)
+        info = source.describe()
+    finally:
+        source.close()
+    _echo_summary(summary)
+    click.echo(f"  {info['events_topic']} ({info['events_type']}, {info['encoding']}), sensor "
+               f"{info['sensor_size'][0]}x{info['sensor_size'][1]}, {info['event_messages']:,} messages")
+    click.echo(f"  GPS {info['gps_topic']} of {info['gps_bag']}, offset {gps_offset:+.3f} s; clock: {info['clock']}")
+
+
+__all__ = ["convert_brisbane", "convert_ddd17", "convert_h5", "convert_rosbag"]

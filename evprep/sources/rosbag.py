@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import itertools
 import struct
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -140,12 +140,17 @@ class EventArrayStream:
     costs one pass.
     """
 
-    def __init__(self, path: Path, reader: Any, topic: str, sensor_size: tuple[int, int]) -> None:
+    def __init__(self, path: Path, reader: Any, topic: str, sensor_size: tuple[int, int], *,
+                 decode: Callable[[bytes | memoryview], np.ndarray] | None = None,
+                 md5: str | None = EVENT_ARRAY_MD5) -> None:
+        """``decode`` turns one raw message into packed events (default: ROS1 :func:`decode_event_array`);
+        ``md5`` is checked on ROS1 connections (ROS2 bags carry none)."""
         self.path = path
         self.reader = reader
         self.topic = topic
         self.sensor_size = sensor_size
-        self.conns = require_topic(reader, path, topic, EVENT_ARRAY, EVENT_ARRAY_MD5)
+        self.decode = decode or decode_event_array
+        self.conns = require_topic(reader, path, topic, EVENT_ARRAY, md5)
         self.messages = 0
         self.messages_damaged = 0
         self.events_out_of_bounds = 0
@@ -160,7 +165,7 @@ class EventArrayStream:
         for _conn, _t_ns, raw in self.reader.messages(connections=self.conns):
             self.messages += 1
             try:
-                packed = decode_event_array(raw)
+                packed = self.decode(raw)
             except (ValueError, struct.error):
                 self.messages_damaged += 1
                 continue
