@@ -42,9 +42,8 @@ from evprep.sources.rosbag import (
     open_bag,
     ros_header_end,
 )
-from evprep.sources.rosmsgs import EVENT_ARRAY, EVENT_ARRAY_MD5, NAVSATFIX, ros1_name
+from evprep.sources.rosmsgs import EVENT_ARRAY, EVENT_ARRAY_MD5, EVENT_PACKET, NAVSATFIX, ros1_name
 
-EVENT_PACKET = "event_camera_msgs/msg/EventPacket"
 EVENT_TYPES = (EVENT_ARRAY, EVENT_PACKET)
 SUPPORTED_ENCODINGS = ("evt3", "libcaer", "mono")
 CLOCK_MESSAGES = 256  # EVT3 messages the sensor → ROS clock offset is the median over

@@ -203,3 +203,42 @@ def decode_mono(payload: np.ndarray, big_endian: bool = False) -> tuple[np.ndarr
     p = (w >> np.uint64(63)).astype(np.uint8)
     dt = (w & np.uint64(0xFFFFFFFF)).astype(np.int64)
     return x, y, dt, p
+
+
+def decode_per_word(words: np.ndarray, width: int, height: int) -> np.ndarray:
+    """A straightforward word-by-word EVT3 decoder: the reference of the tests and the benchmark baseline.
+
+    Returns an (N, 4) int64 array ``[t, x, y, p]`` on the sensor clock, for one stream from its start.
+    """
+    out: list[tuple[int, int, int, int]] = []
+    time_valid = seen_high = False
+    high = low = y = base_x = polarity = 0
+    for word in np.asarray(words, np.uint16).tolist():
+        code = word >> 12
+        if code == TIME_HIGH:
+            t12, last = word & 0xFFF, (high >> 12) & 0xFFF
+            if t12 < last and last - t12 > HIGH_ROLLOVER_MIN_FALL:
+                high += ROLLOVER_US
+            high = (high & ~(ROLLOVER_US - 1)) | (t12 << 12)
+            seen_high = True
+        elif code == TIME_LOW:
+            low = word & 0xFFF
+            if not time_valid and seen_high:
+                time_valid = True
+                continue
+        if not time_valid:
+            continue
+        if code == ADDR_Y:
+            y = word & 0x7FF
+        elif code == ADDR_X:
+            if (word & 0x7FF) < width and y < height:
+                out.append((high | low, word & 0x7FF, y, (word >> 11) & 1))
+        elif code == VECT_BASE_X:
+            base_x, polarity = word & 0x7FF, (word >> 11) & 1
+        elif code in (VECT_12, VECT_8):
+            n_bits = 12 if code == VECT_12 else 8
+            for i in range(n_bits):
+                if word >> i & 1 and base_x + i < width and y < height:
+                    out.append((high | low, base_x + i, y, polarity))
+            base_x += n_bits
+    return np.array(out, np.int64).reshape(-1, 4)

@@ -23,7 +23,20 @@ uint32 width
 Event[] events
 """
 
+#: event_camera_msgs/EventPacket (ros-event-camera/event_camera_msgs), for writing test bags.
+EVENT_PACKET_MSG = """\
+std_msgs/Header header
+uint32 height
+uint32 width
+uint64 seq
+uint64 time_base
+string encoding
+bool is_bigendian
+uint8[] events
+"""
+
 EVENT_ARRAY = "dvs_msgs/msg/EventArray"
+EVENT_PACKET = "event_camera_msgs/msg/EventPacket"
 EVENT_ARRAY_MD5 = "5e8beee5a6c107e504c2e78903c224b8"
 NAVSATFIX = "sensor_msgs/msg/NavSatFix"
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
@@ -32,26 +45,28 @@ IMAGE = "sensor_msgs/msg/Image"
 
 @lru_cache(maxsize=1)
 def typestore() -> Any:
-    """The ROS1 Noetic typestore (its Header has ``seq``) plus ``dvs_msgs/Event`` and ``EventArray``."""
+    """The ROS1 Noetic typestore (its Header has ``seq``) plus ``dvs_msgs`` and ``event_camera_msgs/EventPacket``."""
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     store = get_typestore(Stores.ROS1_NOETIC)
     types = {}
     types.update(get_types_from_msg(EVENT_MSG, "dvs_msgs/msg/Event"))
     types.update(get_types_from_msg(EVENT_ARRAY_MSG, "dvs_msgs/msg/EventArray"))
+    types.update(get_types_from_msg(EVENT_PACKET_MSG, EVENT_PACKET))
     store.register(types)
     return store
 
 
 @lru_cache(maxsize=1)
 def ros2_typestore() -> Any:
-    """The ROS2 Humble typestore plus ``dvs_msgs`` (``time`` becomes ``builtin_interfaces/Time``)."""
+    """The ROS2 Humble typestore plus ``dvs_msgs`` (``time`` is ``builtin_interfaces/Time``) and EventPacket."""
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     store = get_typestore(Stores.ROS2_HUMBLE)
     types = {}
     types.update(get_types_from_msg(EVENT_MSG, "dvs_msgs/msg/Event"))
     types.update(get_types_from_msg(EVENT_ARRAY_MSG, "dvs_msgs/msg/EventArray"))
+    types.update(get_types_from_msg(EVENT_PACKET_MSG, EVENT_PACKET))
     store.register(types)
     return store
 
