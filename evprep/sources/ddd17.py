@@ -113,15 +113,18 @@ class Ddd17Source:
         gps_pair_us: int = GPS_PAIR_US,
         direct: bool = True,
         rotate180: bool = False,
+        sensor_size: tuple[int, int] = SENSOR_SIZE,
     ) -> None:
         """``rotate180`` turns events and frames of an upside-down camera (DDD20's Ford Focus drives) the
-        right way up; ``direct=False`` reads every cell through h5py instead of the heap (for checks)."""
+        right way up; ``direct=False`` reads every cell through h5py instead of the heap (for checks);
+        ``sensor_size`` is DAVIS346's in every DDD file (another size lets tests feed other cameras' words)."""
         self.path = Path(path)
         self.progress = progress
         self.row_batch = row_batch
         self.clock_samples = clock_samples
         self.gps_pair_us = gps_pair_us
         self.rotate180 = rotate180
+        self.sensor_size = sensor_size
         self._h5 = open_h5(self.path, "a DDD17/DDD20 rec<time>.hdf5 file")
         try:
             self._check_layout()
@@ -326,11 +329,11 @@ class Ddd17Source:
             base = (headers["ts_overflow"].astype(np.int64) << TS_OVERFLOW_SHIFT) + self._epoch_offsets(
                 live[keep] + lo)
             out, n_invalid, n_outside = decode_polarity(buf, headers["number"], headers["capacity"], base,
-                                                        SENSOR_SIZE)
+                                                        self.sensor_size)
             self._count("events_invalid", n_invalid)
             self._count("events_out_of_bounds", n_outside)
             if self.rotate180:
-                width, height = SENSOR_SIZE
+                width, height = self.sensor_size
                 out = EventChunk(np.uint16(width - 1) - out.x, np.uint16(height - 1) - out.y, out.t, out.p)
             self._n_polarity_events += len(out)
             bar.update(hi - lo)

@@ -19,7 +19,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from evprep.errors import FormatError, SourceError
+from evprep.errors import EvprepError, FormatError, SourceError
 from evprep.events import EventChunk
 from evprep.geo import PoseTrack, sort_unique_times, track_from_local
 from evprep.sources.base import Frame, open_h5, sniff_format
@@ -34,7 +34,7 @@ from evprep.sources.rosbag import (
     stamp_us,
     topic_connections,
 )
-from evprep.sources.rosmsgs import NAVSATFIX, POSE_STAMPED
+from evprep.sources.rosmsgs import EVENT_ARRAY, EVENT_PACKET, NAVSATFIX, POSE_STAMPED
 
 SENSOR_SIZE = (346, 260)  # DAVIS 346B (width, height)
 
@@ -95,7 +95,16 @@ class MvsecBagSource:
         self.topics = topics
         self._data = open_bag(data)
         self._gt = open_bag(gt) if gt is not None else None
-        self._stream = EventArrayStream(data, self._data, topics.events, SENSOR_SIZE)
+        try:
+            self._stream = EventArrayStream(data, self._data, topics.events, SENSOR_SIZE)
+        except EvprepError as err:
+            other_layout = any(c.msgtype in (EVENT_ARRAY, EVENT_PACKET) for c in self._data.connections)
+            self.close()
+            if not other_layout:
+                raise
+            # An event bag of another layout (another driver, another topic): the generic reader takes it.
+            raise type(err)(f"{err.reason}; this is not an MVSEC bag: convert it with 'evprep convert rosbag'",
+                            path=data) from err
         self._counts: dict[str, int] = {}
         self._position_topic = ""
 
