@@ -3,7 +3,6 @@ by rosbags, the DDD17 decoder on the real caer words, and every bad input as one
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +13,6 @@ from rosbags.rosbag2 import Reader as Reader2
 
 from evprep.cli import main
 from evprep.events import EventChunk
-from evprep.recording import Recording
 from evprep.sources.caer import decode_polarity, device_time_us
 from evprep.sources.ddd17 import Ddd17Source
 from evprep.sources.eventbag import RosbagSource
@@ -232,3 +230,67 @@ def test_shared_decoder_on_real_words_in_ddd_layout(tmp_path):
     assert np.array_equal(ddd.x, bag.x) and np.array_equal(ddd.y, bag.y) and np.array_equal(ddd.p, bag.p)
     shift = ddd.t - bag.t  # one constant: device µs + overflow vs time_base µs
     assert shift.min() == shift.max()
+
+
+# -- ROS2 dvs_msgs and mono bags written by rosbags ---------------------------------------------------------------
+T0_US = 1_700_000_000_000_000
+
+
+def random_events(n: int = 3000, seed: int = 0, width: int = 346, height: int = 260) -> EventChunk:
+    rng = np.random.default_rng(seed)
+    t = np.sort(T0_US + rng.integers(0, 2_000_000, n))
+    return EventChunk.from_arrays(rng.integers(0, width, n), rng.integers(0, height, n), t, rng.integers(0, 2, n))
+
+
+def fixes_around(t0_us: int, seconds: float = 4.0) -> Fixes:
+    t = np.arange(t0_us - 1_000_000, t0_us + int(seconds * 1e6), 200_000) * 1000
+    k = np.linspace(0, 1, len(t))
+    return Fixes(t, 47.377 + 0.001 * k, 8.542 + 0.001 * k)
+
+
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_ros2_dvs_event_array_bag_round_trip(tmp_path, storage):
+    ev = random_events()
+    messages = [(int(ev.t[k]) * 1000, dvs_event_array(int(ev.t[k]) * 1000, ev[k : k + 300], 346, 260, True))
+                for k in range(0, len(ev), 300)]
+    bag = write_bag(tmp_path / f"dvs_{storage}", True, [("/dvs/events", "dvs_msgs/msg/EventArray", messages),
+                                                       gps_topic(fixes_around(T0_US), True)], storage=storage)
+    src = RosbagSource(bag)
+    try:
+        out = all_events(src)
+        track = src.poses()
+    finally:
+        src.close()
+    assert (src.ros2, src.encoding, src.sensor_size, src.messages, len(track)) == (True, "dvs", (346, 260), 10, 25)
+    for name in "xytp":
+        assert np.array_equal(getattr(out, name), getattr(ev, name)), name
+
+
+def test_ros2_mono_event_packets(tmp_path):
+    """mono (event_camera_msgs README layout): header stamp + 32-bit ns delta. Writer and reader are ours."""
+    ev = random_events(2000, seed=3, width=640, height=480)
+    packets = []
+    for k in range(0, len(ev), 500):
+        part = ev[k : k + 500]
+        stamp_ns = int(part.t[0]) * 1000
+        dt = (part.t.astype(np.uint64) * 1000 - np.uint64(stamp_ns))
+        words = (part.p.astype(np.uint64) << 63) | (part.y.astype(np.uint64) << 48) | (
+            part.x.astype(np.uint64) << 32) | dt
+        packets.append(Packet(stamp_ns, words.astype("<u8").tobytes(), "mono"))
+    bag = write_bag(tmp_path / "mono", True, [packet_topic(packets, True), gps_topic(fixes_around(T0_US), True)])
+    src = RosbagSource(bag)
+    try:
+        out = all_events(src)
+    finally:
+        src.close()
+    for name in "xytp":
+        assert np.array_equal(getattr(out, name), getattr(ev, name)), name
+
+
+def test_ros1_event_packets_written_by_rosbags_parse_like_the_real_bag(tmp_path):
+    real = read_packets(EVT3_BAG)[:40]
+    packets = [Packet(m.stamp_ns, bytes(m.payload), m.encoding, m.time_base, m.width, m.height, m.seq) for m in real]
+    bag = write_bag(tmp_path / "evt3.bag", False, [packet_topic(packets, False)])
+    again = read_packets(bag)
+    assert [(m.stamp_ns, m.seq, m.encoding, bytes(m.payload)) for m in again] == [
+        (m.stamp_ns, m.seq, m.encoding, bytes(m.payload)) for m in real]
