@@ -412,3 +412,15 @@ def _event_array_size(raw: bytes | memoryview, ros2: bool) -> tuple[int, int]:
 def _cdr_event_array(raw: bytes | memoryview) -> np.ndarray:
     return parse_event_array_cdr(raw)[2]
 
+
+
+def read_event_packets(path: Path, topic: str | None = None) -> list[EventPacketMessage]:
+    """Every parsed EventPacket of a bag's event topic (for tests and benchmarks: the whole list in memory)."""
+    reader, ros2 = open_any_bag(Path(path))
+    try:
+        _topic, _msgtype, conns = find_topic(reader, Path(path), topic, (EVENT_PACKET,), "EventPacket",
+                                            "--events-topic")
+        with bag_read_errors(Path(path)):
+            return [parse_event_packet(bytes(raw), ros2) for _c, _t, raw in reader.messages(connections=conns)]
+    finally:
+        reader.close()

@@ -8,16 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from rosbags.rosbag1 import Reader as Reader1
-from rosbags.rosbag2 import Reader as Reader2
 
 from evprep.cli import main
 from evprep.events import EventChunk
 from evprep.sources.caer import decode_polarity, device_time_us
 from evprep.sources.ddd17 import Ddd17Source
-from evprep.sources.eventbag import RosbagSource
+from evprep.sources.eventbag import RosbagSource, read_event_packets
 from evprep.sources.evt3 import Evt3Decoder, decode_per_word
-from evprep.sources.packets import EventPacketMessage, parse_event_packet
+from evprep.sources.packets import EventPacketMessage
 from evprep.synth.ddd17_writer import DddFileWriter, packet_header
 from evprep.synth.eventbag_writer import (
     Fixes,
@@ -38,9 +36,7 @@ LIBCAER_OFFSET_S = 270_073_522  # the same for the libcaer bag
 
 
 def read_packets(bag: Path) -> list[EventPacketMessage]:
-    ros2 = bag.is_dir()
-    with Reader2(bag) if ros2 else Reader1(bag) as reader:
-        return [parse_event_packet(bytes(raw), ros2) for _c, _t, raw in reader.messages()]
+    return read_event_packets(bag)
 
 
 def all_events(source: RosbagSource) -> EventChunk:

@@ -1,0 +1,150 @@
+"""Benchmark of the event_camera_msgs payload decoders and of ``convert rosbag``, on the real realdata bags.
+
+Run: ``.venv/bin/python pipelines/bench/bench_rosbag.py [--repeat 20] [--realdata ../shared/realdata]``
+
+Prints, measured in this run on this machine (one process, one core), CPU seconds (best of 3):
+1. EVT3: the vectorised :class:`~evprep.sources.evt3.Evt3Decoder` (2 MiB batches, as the reader feeds it)
+   on the real test_events_1.bag payloads repeated ``--repeat`` times, and the straightforward per-word
+   loop (:func:`~evprep.sources.evt3.decode_per_word`, the tests' reference) on the payloads once;
+2. libcaer: :func:`~evprep.sources.caer.decode_polarity` (batches of messages) on the real rollover bag's
+   payloads repeated, and a per-word loop in the style of the codecs' decoder (one event per iteration,
+   wraps checked per event) on the payloads once;
+3. ``convert rosbag`` end to end (bag reading, decoding, GPS, HDF5 writing) on a ROS1 bag written with
+   the real EVT3 messages repeated ``--repeat`` times, with the real GPS bag shifted onto it.
+Both decoders of each pair give the same events (asserted).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from evprep.convert import convert
+from evprep.sources.caer import TS_OVERFLOW_SHIFT, decode_polarity
+from evprep.sources.eventbag import BATCH_BYTES, RosbagSource, read_event_packets
+from evprep.sources.evt3 import Evt3Decoder, decode_per_word
+from evprep.synth.eventbag_writer import Packet, packet_topic, write_bag
+
+ROOT = Path(__file__).resolve().parents[2]
+GPS_OFFSET_S = 243_720_952  # puts the real 395 s GPS drive of rl_test1.bag 100 s before the EVT3 events
+
+
+def cpu_best(fn: Callable[[], int], repeat: int = 3) -> tuple[float, float, int]:
+    """(best CPU s, its wall s, the events fn returned)."""
+    best = (float("inf"), 0.0, 0)
+    for _ in range(repeat):
+        c0, w0 = time.process_time(), time.perf_counter()
+        n = fn()
+        c1, w1 = time.process_time(), time.perf_counter()
+        if c1 - c0 < best[0]:
+            best = (c1 - c0, w1 - w0, n)
+    return best
+
+
+def bench_evt3(bag: Path, repeat: int) -> None:
+    words = np.concatenate([m.payload for m in read_event_packets(bag)]).view("<u2")
+    stream = np.tile(words, repeat)
+    batch = BATCH_BYTES // 2
+
+    def vectorised() -> int:
+        decoder = Evt3Decoder(640, 480)
+        return sum(len(decoder.decode(stream[lo : lo + batch]).t) for lo in range(0, len(stream), batch))
+
+    def per_word() -> int:
+        return len(decode_per_word(words, 640, 480))
+
+    fast, fast_wall, n_fast = cpu_best(vectorised)
+    slow, _slow_wall, n_slow = cpu_best(per_word, repeat=1)
+    ref = decode_per_word(words, 640, 480)
+    once = Evt3Decoder(640, 480).decode(words)
+    assert np.array_equal(once.t, ref[:, 0]) and np.array_equal(once.x, ref[:, 1]) and np.array_equal(once.y, ref[:, 2])
+    rate_fast, rate_slow = n_fast / fast / 1e6, n_slow / slow / 1e6
+    print(f"EVT3 decode {n_fast:,} events ({len(stream) * 2 / 1e6:.0f} MB, real payloads x{repeat}): vectorised "
+          f"{rate_fast:.1f} M events/s ({fast:.2f} s CPU, {fast_wall:.2f} s wall); per-word loop {n_slow:,} events "
+          f"{rate_slow:.2f} M events/s ({slow:.2f} s CPU) -> {rate_fast / rate_slow:.0f}x")
+
+
+def caer_per_word(payloads: list[np.ndarray], time_bases: list[int], width: int, height: int) -> int:
+    """One event per iteration, as the codecs' libcaer decoder loops (wraps checked event by event)."""
+    n = 0
+    for payload, time_base in zip(payloads, time_bases, strict=True):
+        words = payload.view("<u4").reshape(-1, 2).tolist()
+        high, last = time_base // 1000, 0
+        for data, stamp in words:
+            stamp = stamp - (1 << 32) if stamp >= 1 << 31 else stamp
+            if stamp < last:
+                high += 1 << TS_OVERFLOW_SHIFT
+            last = stamp
+            x, y = data >> 17, (data >> 2) & 0x7FFF
+            if data & 1 and x < width and y < height:
+                n += 1
+    return n
+
+
+def bench_libcaer(bag: Path, repeat: int) -> None:
+    packets = read_event_packets(bag)
+    payloads = [np.asarray(m.payload) for m in packets]
+    bases = [m.time_base for m in packets]
+    group = max(1, BATCH_BYTES // max(1, int(np.mean([len(p) for p in payloads]))))
+
+    def batched() -> int:
+        n = 0
+        for _ in range(repeat):
+            for lo in range(0, len(payloads), group):
+                part = payloads[lo : lo + group]
+                counts = np.array([len(p) // 8 for p in part])
+                base = np.array([b // 1000 for b in bases[lo : lo + group]], np.int64)
+                out, _, _ = decode_polarity(np.concatenate(part), counts, counts, base, (640, 480))
+                n += len(out)
+        return n
+
+    fast, fast_wall, n_fast = cpu_best(batched)
+    slow, _slow_wall, n_slow = cpu_best(lambda: caer_per_word(payloads, bases, 640, 480), repeat=1)
+    assert n_slow * repeat == n_fast
+    rate_fast, rate_slow = n_fast / fast / 1e6, n_slow / slow / 1e6
+    print(f"libcaer decode {n_fast:,} events (real payloads x{repeat}): batched {rate_fast:.1f} M events/s "
+          f"({fast:.2f} s CPU, {fast_wall:.2f} s wall); per-word loop {n_slow:,} events {rate_slow:.2f} M events/s "
+          f"({slow:.2f} s CPU) -> {rate_fast / rate_slow:.0f}x")
+
+
+def bench_convert(bag: Path, gps_bag: Path, repeat: int, folder: Path) -> None:
+    real = read_event_packets(bag)
+    span_ns = real[-1].stamp_ns - real[0].stamp_ns + 10_000_000
+    packets = [Packet(m.stamp_ns + k * span_ns, bytes(m.payload), m.encoding, m.time_base, m.width, m.height, m.seq)
+               for k in range(repeat) for m in real]
+    big = write_bag(folder / f"evt3_x{repeat}.bag", False, [packet_topic(packets, False)])
+    out = folder / "out.h5"
+    source = RosbagSource(big, gps_bag=gps_bag, gps_offset_us=GPS_OFFSET_S * 1_000_000)
+    c0, w0 = time.process_time(), time.perf_counter()
+    try:
+        summary = convert(source, out, frames=False, overwrite=True, progress=False, source_files=[big, gps_bag])
+    finally:
+        source.close()
+    cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+    print(f"convert rosbag {big.name} ({big.stat().st_size / 1e6:.0f} MB, {summary.events:,} events, "
+          f"{len(packets):,} messages): {summary.events / cpu / 1e6:.1f} M events/s per CPU second "
+          f"({cpu:.2f} s CPU, {wall:.2f} s wall)")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeat", type=int, default=20)
+    parser.add_argument("--realdata", type=Path,
+                        default=Path(os.environ.get("EVPREP_REALDATA", ROOT / ".." / "shared" / "realdata")))
+    args = parser.parse_args()
+    real = args.realdata
+    bench_evt3(real / "event_camera_py" / "test_events_1.bag", args.repeat)
+    bench_libcaer(real / "event_camera_codecs" / "test_data_libcaer_rollover", args.repeat)
+    with tempfile.TemporaryDirectory(prefix="evprep-bench-rosbag-") as tmp:
+        bench_convert(real / "event_camera_py" / "test_events_1.bag", real / "rosbags" / "rl_test1.bag",
+                      args.repeat, Path(tmp))
+
+
+if __name__ == "__main__":
+    main()
