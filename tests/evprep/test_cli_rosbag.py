@@ -146,3 +146,18 @@ def test_convert_mvsec_points_other_event_bags_to_convert_rosbag(here):
     assert run("convert", "mvsec", EVT3_BAG, "-o", "out.h5", "--quiet") == (1, (
         f"Error: {EVT3_BAG}: no topic /davis/left/events; the bag has: /event_camera/events "
         "(event_camera_msgs/EventPacket); this is not an MVSEC bag: convert it with 'evprep convert rosbag'\n"))
+
+
+def test_ros1_dvs_bag_of_the_mvsec_layout(here):
+    from tests.evprep.mvsec_fixtures import make_case, write_case
+
+    case = make_case()
+    write_case(here, case)
+    code, out = convert("seq_data.bag", "--gps-bag", "seq_gt.bag")
+    assert code == 0, out
+    assert out.splitlines()[1] == "  events 20,000 over 2.0 s, frames 0, poses 15 (EPSG:32618, 61 m)"
+    assert out.splitlines()[3] == "  /davis/left/events (dvs_msgs/EventArray, dvs), sensor 346x260, 60 messages"
+    with Recording(here / "out.h5") as rec:
+        ev = rec.events_at(0, rec.n_events)
+    for name in "xytp":
+        assert np.array_equal(getattr(ev, name), getattr(case.events, name)), name
