@@ -14,7 +14,7 @@ from evprep.cli.common import (
     overwrite_option,
     quiet_option,
 )
-from evprep.errors import ConfigError
+from evprep.errors import ConfigError, EvprepError
 
 
 def _echo_summary(summary: object) -> None:
@@ -44,6 +44,9 @@ def convert_mvsec(
     from evprep.convert import convert as run_convert
     from evprep.sources.mvsec import open_mvsec
 
+    if data.is_dir() and (data / "metadata.yaml").exists():
+        raise EvprepError("is a ROS2 bag folder, not an MVSEC bag: convert it with 'evprep convert rosbag'",
+                          path=data)
     existing_file(data, ".bag or .hdf5 file")
     if gt is not None:
         existing_file(gt, ".bag or .hdf5 file")

@@ -161,3 +161,9 @@ def test_ros1_dvs_bag_of_the_mvsec_layout(here):
         ev = rec.events_at(0, rec.n_events)
     for name in "xytp":
         assert np.array_equal(getattr(ev, name), getattr(case.events, name)), name
+
+
+def test_convert_mvsec_points_a_ros2_bag_folder_to_convert_rosbag(here):
+    shutil.copytree(LIBCAER_BAG, here / "ros2bag")
+    assert run("convert", "mvsec", "ros2bag", "-o", "out.h5", "--quiet") == (1, (
+        "Error: ros2bag: is a ROS2 bag folder, not an MVSEC bag: convert it with 'evprep convert rosbag'\n"))
