@@ -25,9 +25,10 @@ so the reader feeds whole batches of message payloads back to back. No word befo
 that follows a TIME_HIGH is used (no time is known yet), as in the codecs' decoder.
 
 The vectorised decode: every state value at every word is "the value of the latest setter word at or
-before it", i.e. a gather through the running count of setter words (``np.cumsum`` of a mask); rollovers
-are a cumulative sum over TIME_HIGH words; the vector base is the last VECT_BASE_X plus the running sum
-of 12s and 8s since it; and events of vector words are expanded by a 4096-entry table of set-bit positions.
+before it", i.e. the running maximum (``np.maximum.accumulate``) of ``position << 12 | payload`` keys of
+that kind of setter word; rollovers are a running count of falling TIME_HIGH words; the vector base is
+the last VECT_BASE_X plus the running sum of 12s and 8s since it; and events of vector words are expanded
+by a 4096-entry table of set-bit positions.
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ UNDEFINED_CODES = (1, 11, 12, 13)
 HIGH_ROLLOVER_MIN_FALL = 10  # the codecs' rule: a TIME_HIGH that falls by ≤ 10 is jitter, not a rollover
 ROLLOVER_US = 1 << 24
 CACHE_WORDS = 1 << 15  # words decoded per numpy pass (see Evt3Decoder.decode)
+_POSITION_KEYS = np.arange(CACHE_WORDS + 3, dtype=np.int32) << 12  # fits: (2^15 + 3) << 12 < 2^31
 
 
 
@@ -101,7 +103,7 @@ class Evt3Decoder:
         start = self._first_timed_word(code)
         if start:
             self.counts["evt3_words_before_time"] += start
-            self._event_times(words[:start], code[:start], np.empty(0, np.intp))  # only the clock runs on
+            self._word_states(words[:start], code[:start], rows=False)  # only the clock runs on
             words, code = words[start:], code[start:]
         if len(words) == 0:
             return _empty()
@@ -115,8 +117,8 @@ class Evt3Decoder:
             event_words = words.take(owner)
             x = event_words & np.uint16(0x7FF)
             p = (event_words >> 11).astype(np.uint8) & np.uint8(1)
-        t = self._event_times(words, code, owner)
-        y = self._event_rows(words, code, owner)
+        t_word, y_word = self._word_states(words, code)
+        t, y = t_word.take(owner), y_word.take(owner)
         inside = (x < self.width) & (y < self.height)
         if not inside.all():
             self.counts["events_out_of_bounds"] += int(len(inside) - np.count_nonzero(inside))
@@ -124,33 +126,42 @@ class Evt3Decoder:
         return Evt3Events(x.astype(np.uint16, copy=False), y, t, p)
 
     # -- state propagation ------------------------------------------------------------------------
-    def _event_times(self, words: np.ndarray, code: np.ndarray, owner: np.ndarray) -> np.ndarray:
-        """The µs time of the event words at ``owner``: latest TIME_HIGH (with rollovers) | latest TIME_LOW.
+    def _word_states(self, words: np.ndarray, code: np.ndarray, *, rows: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """The µs time and the row at every word, by running maxima of (position, value) keys.
 
-        The high/low pair is first resolved on the (short) sequence of time words; each event word then
-        takes the value of the latest time word before it.
+        Each setter word gets the key ``position << 12 | payload``; the running maximum of the keys of
+        one kind is then the latest such setter at every word, its low bits the value — scans and
+        elementwise operations only, which run several times faster than gathers here. The carried
+        state enters as three setter words put in front. A TIME_HIGH more than 10 below the one before it
+        is a rollover (a running count). ``rows=False`` leaves the row state alone (words before the
+        first time, which the row must not take from).
         """
-        is_time = (code == TIME_LOW) | (code == TIME_HIGH)
-        time_words = np.compress(is_time, words)  # compress: 4x faster than a boolean index here
-        is_high = (time_words >> 12) == TIME_HIGH
-        values = (time_words & 0xFFF).astype(np.int64)
-        high12 = np.compress(is_high, values)
-        prev = np.concatenate([[(self.high >> 12) & 0xFFF], high12[:-1]])
-        rollover = (high12 < prev) & (prev - high12 > HIGH_ROLLOVER_MIN_FALL)
-        epochs = (self.high >> 24) + np.cumsum(rollover, dtype=np.int32)
-        highs = np.concatenate([[self.high], (epochs.astype(np.int64) << 24) | (high12 << 12)])
-        lows = np.concatenate([[self.low], np.compress(~is_high, values)])
-        at_time_word = np.concatenate([[self.high | self.low],
-                                       highs.take(np.cumsum(is_high, dtype=np.int32))
-                                       | lows.take(np.cumsum(~is_high, dtype=np.int32))])
-        self.high, self.low = int(highs[-1]), int(lows[-1])
-        return at_time_word.take(np.cumsum(is_time, dtype=np.int32).take(owner))
-
-    def _event_rows(self, words: np.ndarray, code: np.ndarray, owner: np.ndarray) -> np.ndarray:
-        is_y = code == ADDR_Y
-        rows = np.concatenate([np.array([self.y], np.uint16), np.compress(is_y, words) & np.uint16(0x7FF)])
-        self.y = int(rows[-1])
-        return rows.take(np.cumsum(is_y, dtype=np.int32).take(owner))
+        n = len(words)
+        lead = np.array([(TIME_HIGH << 12) | ((self.high >> 12) & 0xFFF), (TIME_LOW << 12) | self.low,
+                         (ADDR_Y << 12) | self.y], np.uint16)
+        w = np.concatenate([lead, words])
+        c = np.concatenate([lead >> 12, code])
+        keyed = _POSITION_KEYS[: n + 3] | (w & 0xFFF)
+        is_high = c == TIME_HIGH
+        # keyed * mask, not np.where: the same keys, measured 20x cheaper here
+        high12 = np.maximum.accumulate(keyed * is_high) & 0xFFF
+        low12 = np.maximum.accumulate(keyed * (c == TIME_LOW)) & 0xFFF
+        t = ((high12[3:] << 12) | low12[3:]).astype(np.int64)
+        fall = is_high[1:] & (high12[1:] + HIGH_ROLLOVER_MIN_FALL < high12[:-1])
+        epochs = self.high >> 24
+        if fall.any():
+            count = np.cumsum(fall, dtype=np.int32)
+            t += (count[2:].astype(np.int64) + epochs) << 24
+            epochs += int(count[-1])
+        elif epochs:
+            t += np.int64(epochs) << 24
+        self.high = (epochs << 24) | (int(high12[-1]) << 12)
+        self.low = int(low12[-1])
+        if not rows:
+            return t, np.empty(0, np.uint16)
+        y = (np.maximum.accumulate(keyed * (c == ADDR_Y)) & 0x7FF).astype(np.uint16)
+        self.y = int(y[-1])
+        return t, y[3:]
 
     def _first_timed_word(self, code: np.ndarray) -> int:
         """Index of the first word decoded with a known time (0 once the time is known)."""
