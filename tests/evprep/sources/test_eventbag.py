@@ -10,6 +10,7 @@ import pytest
 from click.testing import CliRunner
 
 from evprep.cli import main
+from evprep.errors import SourceError
 from evprep.events import EventChunk
 from evprep.sources.caer import decode_polarity, device_time_us
 from evprep.sources.ddd17 import Ddd17Source
@@ -290,3 +291,17 @@ def test_ros1_event_packets_written_by_rosbags_parse_like_the_real_bag(tmp_path)
     again = read_packets(bag)
     assert [(m.stamp_ns, m.seq, m.encoding, bytes(m.payload)) for m in again] == [
         (m.stamp_ns, m.seq, m.encoding, bytes(m.payload)) for m in real]
+
+
+def test_several_event_topics_must_be_chosen(tmp_path):
+    packets = [Packet(T0_US * 1000 + k, b"", "evt3") for k in range(2)]
+    bag = write_bag(tmp_path / "two", True, [packet_topic(packets, True, "/left/events"),
+                                            packet_topic(packets, True, "/right/events")])
+    with pytest.raises(SourceError, match=r"several event topics \(/left/events, /right/events\); choose one with "
+                                          r"--events-topic$"):
+        RosbagSource(bag)
+    src = RosbagSource(bag, events_topic="/right/events")
+    try:
+        assert src.topic == "/right/events" and src.encoding == "evt3"
+    finally:
+        src.close()
