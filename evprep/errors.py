@@ -42,3 +42,11 @@ class ShardError(EvprepError):
 
 class ConfigError(EvprepError):
     """A configuration value or a combination of options is invalid."""
+
+
+class OutputError(EvprepError):
+    """An output cannot be written where asked: it exists already, or its folder is missing."""
+
+
+class CheckpointError(EvprepError):
+    """A checkpoint or run directory is missing, unreadable, or not what the command needs."""
