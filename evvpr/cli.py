@@ -1,52 +1,27 @@
-"""The ``evvpr`` command line: train, eval, embed (thin commands over the library)."""
+"""The ``evvpr`` command line: train, eval, embed, init (thin commands over the library)."""
 
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import click
 
 from evprep.cli.common import ErrorReportingGroup, quiet_option
+from evprep.errors import ConfigError, OutputError
 from evvpr import __version__
-
-
-def config_options(f: Callable[..., Any]) -> Callable[..., Any]:
-    """``--config FILE.toml`` and repeatable ``--set SECTION.KEY=VALUE``, shared by train and init."""
-    f = click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE",
-                     help="Override one configuration value (repeatable), e.g. --set train.lr=1e-5.")(f)
-    return click.option("--config", "config_file", type=click.Path(dir_okay=False, path_type=Path),
-                        help="TOML configuration (e.g. pipelines/event_vpr.toml).")(f)
-
-
-device_option = click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True,
-                             help="Where the network runs (under torchrun: one process per GPU).")
-
-
-def _shard_dir(path: Path) -> Path:
-    from evprep.errors import ShardError
-
-    if not path.is_dir():
-        raise ShardError("no such shard directory", path=path)
-    return path
-
-
-def _torch_device(name: str):  # -> torch.device
-    import torch
-
-    from evprep.errors import ConfigError
-
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ConfigError("--device cuda, but torch sees no CUDA device")
-    return torch.device(name)
+from evvpr.cli_baselines import baseline, compare_cmd
+from evvpr.cli_common import advice, config_options, device_option, echo_recalls
 
 
 @click.group(cls=ErrorReportingGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="evvpr")
 def main() -> None:
     """Train and evaluate Event-VPR on evprep shard directories."""
+
+
+main.add_command(baseline)
+main.add_command(compare_cmd)
 
 
 @main.command()
@@ -60,7 +35,6 @@ def main() -> None:
 def train(shards: Path, run_dir: Path, config_file: Path | None, overrides: tuple[str, ...], resume: bool,
           device: str, quiet: bool) -> None:
     """Train Event-VPR on the train split of SHARDS."""
-    from evprep.errors import ConfigError
     from evvpr.config import load_config, parse_override
 
     if resume and config_file is not None:
@@ -79,9 +53,9 @@ def train(shards: Path, run_dir: Path, config_file: Path | None, overrides: tupl
         config = load_config(config_file, overrides)
     from evvpr.train import fit
 
-    shard_dir = _shard_dir(shards)
-    result = fit(shard_dir, run_dir, config, resume=resume, resume_changes=changes, device_name=device,
-                 progress=not quiet, log=click.echo)
+    with advice((OutputError, "; pass --resume to continue it or choose another --out")):
+        result = fit(shards, run_dir, config, resume=resume, resume_changes=changes, changes_origin="--set",
+                     device_name=device, progress=not quiet, log=click.echo)
     if os.environ.get("RANK", "0") != "0":
         return  # under torchrun, rank 0 reports
     best = f", best val R@5 {result.best_r5:.2f}" if result.best_r5 >= 0 else ""
@@ -103,31 +77,14 @@ def train(shards: Path, run_dir: Path, config_file: Path | None, overrides: tupl
 def eval_cmd(run: Path, shards: Path, split: str, out_dir: Path | None, phi: float | None, no_positive: str | None,
              batch_size: int | None, device: str, quiet: bool) -> None:
     """Recall@N of a trained run (RUN directory or checkpoint file) on a split of SHARDS."""
-    from evprep.errors import ConfigError
-    from evprep.shards import ShardSet
-    from evvpr.evaluate import evaluate_shards, load_model, write_recalls
+    from evvpr.evaluate import evaluate_run
 
-    torch_device = _torch_device(device)
-    shard_set = ShardSet(_shard_dir(shards))
-    model, config, ckpt = load_model(run, shard_set.sensor_size, torch_device)
-    phi_m = phi if phi is not None else config.eval.phi_m
-    if phi_m is None:
-        phi_m = float(shard_set.thresholds["phi_m"])
-    if phi_m <= 0:
-        raise ConfigError(f"--phi must be positive, got {phi_m}")
-    result = evaluate_shards(model, shard_set, split, phi_m=phi_m, ns=config.eval.recall_n,
-                             no_positive=no_positive or config.eval.no_positive,
-                             batch_size=batch_size or config.eval.batch_size, device=torch_device,
-                             frames=config.model.representation == "frames",
-                             num_workers=config.train.num_workers, progress=not quiet)
-    if out_dir is None:
-        out_dir = (run if run.is_dir() else ckpt.parent) / f"eval-{split}"
-    write_recalls(result, out_dir)
-    click.echo(result.table.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
-    overall = result.table[result.table["recording"] == "all"].iloc[0]
-    handling = "counted as misses" if result.no_positive == "keep" else "left out"
-    click.echo(f"{ckpt} on {split}: {int(overall['queries'])} queries, {int(overall['without_positive'])} without a "
-               f"database bin within {phi_m:g} m ({handling}); wrote {out_dir}")
+    if phi is not None and phi <= 0:
+        raise ConfigError(f"--phi must be positive, got {phi}")
+    with advice():
+        evaluation = evaluate_run(run, shards, split, out_dir=out_dir, phi_m=phi, no_positive=no_positive,
+                                  batch_size=batch_size, device_name=device, progress=not quiet)
+    echo_recalls(evaluation.recalls, f"{evaluation.checkpoint} on {split}", evaluation.out_dir)
 
 
 @main.command()
@@ -143,26 +100,13 @@ def eval_cmd(run: Path, shards: Path, split: str, out_dir: Path | None, phi: flo
 def embed(run: Path, shards: Path, output: Path, split: str, batch_size: int | None, overwrite: bool, device: str,
           quiet: bool) -> None:
     """Descriptors of every bin of SHARDS (with ids, positions, roles) for other tools."""
-    from evprep.errors import ConfigError
-    from evprep.shards import ShardSet
-    from evvpr.config import to_toml
-    from evvpr.data import ShardDataset
-    from evvpr.evaluate import compute_descriptors, load_model, split_rows, write_embeddings
+    from evvpr.evaluate import embed_shards
 
-    if output.exists() and not overwrite:
-        raise ConfigError("output exists; pass --overwrite to replace it", path=output)
-    torch_device = _torch_device(device)
-    shard_set = ShardSet(_shard_dir(shards))
-    model, config, ckpt = load_model(run, shard_set.sensor_size, torch_device)
-    rows = split_rows(shard_set.bins, split)
-    dataset = ShardDataset(shard_set, frames=config.model.representation == "frames")
-    descriptors = compute_descriptors(model, dataset, rows, batch_size=batch_size or config.eval.batch_size,
-                                      device=torch_device, num_workers=config.train.num_workers,
-                                      progress=not quiet, desc="descriptors")
-    write_embeddings(output, descriptors, shard_set.bins.iloc[rows], checkpoint=ckpt, crs=shard_set.crs,
-                     config_toml=to_toml(config))
-    click.echo(f"{output}: {len(rows)} descriptors of dimension {descriptors.shape[1] if len(rows) else 0} "
-               f"({split} split{'s' if split == 'all' else ''}) from {ckpt}")
+    with advice((OutputError, "; pass --overwrite to replace it")):
+        embedding = embed_shards(run, shards, output, split, batch_size=batch_size, overwrite=overwrite,
+                                 device_name=device, progress=not quiet)
+    click.echo(f"{output}: {embedding.count} descriptors of dimension {embedding.dim} "
+               f"({split} split{'s' if split == 'all' else ''}) from {embedding.checkpoint}")
 
 
 @main.command("init")
@@ -175,36 +119,15 @@ def embed(run: Path, shards: Path, output: Path, split: str, batch_size: int | N
 def init_cmd(shards: Path, run_dir: Path, config_file: Path | None, overrides: tuple[str, ...], device: str,
              quiet: bool) -> None:
     """Write RUN/init.pt: the network as `evvpr train` starts it (the untrained baseline for `evvpr eval`)."""
-    import torch
+    from evvpr.config import load_config
+    from evvpr.train import init_run
 
-    from evprep.atomic import write_text_atomic
-    from evprep.shards import ShardSet
-    from evvpr.checkpoint import save_checkpoint
-    from evvpr.config import load_config, resolve_from_manifest, to_toml
-    from evvpr.train import build_model, init_netvlad, prepare_data
+    config = load_config(config_file, overrides)
+    with advice():
+        result = init_run(shards, run_dir, config, device_name=device, progress=not quiet)
+    click.echo(f"{result.checkpoint}: untrained network (NetVLAD by k-means: K = {result.clusters}, "
+               f"alpha = {result.alpha:.2f})")
 
-    torch_device = _torch_device(device)
-    shard_set = ShardSet(_shard_dir(shards))
-    config = resolve_from_manifest(load_config(config_file, overrides), shard_set.thresholds)
-    data = prepare_data(shard_set, config)
-    # The same seeding and order as the start of a training run, so init.pt equals its step-0 weights:
-    # random backbone (or model.weights), NetVLAD initialised by k-means on training database bins.
-    torch.manual_seed(config.train.seed)
-    model = build_model(config, shard_set.sensor_size).to(torch_device)
-    alpha = init_netvlad(model, data, config, torch_device, progress=not quiet)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(run_dir / "config.toml", to_toml(config))
-    path = run_dir / "init.pt"
-    save_checkpoint(path, {"config": config.to_dict(), "model": model.state_dict(),
-                           "sensor_size": list(shard_set.sensor_size), "state": {"step": 0}})
-    click.echo(f"{path}: untrained network (NetVLAD by k-means: K = {config.model.clusters}, alpha = {alpha:.2f})")
-
-
-# the baselines and the comparison table live in their own module (evvpr/cli_baselines.py)
-from evvpr.cli_baselines import baseline, compare_cmd  # noqa: E402
-
-main.add_command(baseline)
-main.add_command(compare_cmd)
 
 if __name__ == "__main__":
     main()

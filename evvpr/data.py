@@ -7,14 +7,23 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from evprep.errors import ShardError
 from evprep.shards import ShardSet
 from evvpr.batch import EventBatch
+
+
+def open_shards(directory: Path, *, verify: bool = True) -> ShardSet:
+    """The ShardSet of a shard directory (``verify``: check every shard's sha256 first)."""
+    if not Path(directory).is_dir():
+        raise ShardError("no such shard directory", path=directory)
+    return ShardSet(directory, verify=verify)
 
 
 class Sample(NamedTuple):
@@ -67,7 +76,7 @@ class ShardDataset(Dataset[Sample]):
 
 
 def collate_samples(samples: Sequence[Sample]) -> EventBatch:
-    """Concatenate the samples' events with their position in the batch as the b column (DESIGN §6)."""
+    """Concatenate the samples' events with their position in the batch as the b column (see EventBatch)."""
     sizes = [len(s.events) for s in samples]
     events = np.empty((sum(sizes), 5), dtype=np.float32)
     start = 0
@@ -95,7 +104,7 @@ class IndexSubset(Dataset[Sample]):
         return self.dataset[int(self.rows[i])]
 
 
-class Tuple(NamedTuple):
+class TrainingTuple(NamedTuple):
     """A training tuple: query, best positive, hard negatives (positional rows of the ShardSet)."""
 
     query: int
@@ -147,7 +156,7 @@ class TupleDataset(Dataset[list[Sample]]):
     with ``seed + [first + i]`` (``first``: the position of ``tuples[0]`` in its chunk), so a resumed run draws
     exactly what the interrupted one would have."""
 
-    def __init__(self, dataset: ShardDataset, tuples: Sequence[Tuple], augment: Augment | None = None,
+    def __init__(self, dataset: ShardDataset, tuples: Sequence[TrainingTuple], augment: Augment | None = None,
                  seed: Sequence[int] = (), first: int = 0):
         self.dataset = dataset
         self.tuples = list(tuples)

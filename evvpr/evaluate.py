@@ -1,4 +1,5 @@
-"""Evaluation: descriptors of database and queries, faiss kNN, Recall@N within φ (training.md §7).
+"""Evaluation: descriptors of database and queries, faiss kNN, Recall@N within φ; a run's evaluation
+(:func:`evaluate_run`) and its descriptors for other tools (:func:`embed_shards`).
 
 A query is correct at N when any of its N nearest database bins (descriptor space) lies within φ metres of
 it. Queries with no database bin within φ cannot be correct: with ``no_positive = "keep"`` (default, as
@@ -8,10 +9,10 @@ with ``"drop"`` they are left out. Their number is always reported."""
 from __future__ import annotations
 
 import json
-import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -20,7 +21,11 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from evprep.atomic import atomic_path, write_text_atomic
-from evvpr.data import IndexSubset, ShardDataset, collate_samples
+from evprep.errors import ConfigError, OutputError, ShardError
+from evprep.shards import ShardSet
+from evvpr.config import to_toml
+from evvpr.data import IndexSubset, ShardDataset, collate_samples, open_shards
+from evvpr.distributed import torch_device
 from evvpr.mining import neighbours_within
 
 
@@ -89,6 +94,11 @@ class RecallTable:
     phi_m: float
     no_positive: str
 
+    @property
+    def overall(self) -> pd.Series:
+        """The ``all`` row."""
+        return self.table[self.table["recording"] == "all"].iloc[0]
+
     def to_json(self) -> dict:
         return {"phi_m": self.phi_m, "no_positive": self.no_positive,
                 "note": "queries without a database bin within phi are kept as misses" if self.no_positive == "keep"
@@ -155,7 +165,6 @@ def write_recalls(result: RecallTable, out_dir: Path) -> list[Path]:
 # -- checkpoints → results ---------------------------------------------------------------------------
 def load_model(run_or_ckpt: Path, sensor_size: tuple[int, int], device: torch.device):  # -> (EventVPRNet, Config, Path)
     """The network of a run directory (best.pt, else last.pt) or a checkpoint file, in eval mode."""
-    from evprep.errors import ConfigError
     from evvpr.checkpoint import checkpoint_config, find_checkpoint, load_checkpoint
     from evvpr.models import EventVPRNet
 
@@ -178,25 +187,94 @@ def split_rows(bins: pd.DataFrame, split: str, role: int | None = None) -> np.nd
     return np.flatnonzero(mask)
 
 
-def evaluate_shards(model: torch.nn.Module, shards, split: str, *, phi_m: float, ns: Sequence[int],
-                    no_positive: str, batch_size: int, device: torch.device, frames: bool = False,
-                    num_workers: int = 0, progress: bool = False) -> RecallTable:
-    """Recall@N of the split's queries against the split's database."""
-    from evprep.errors import ShardError
-
-    bins = shards.bins
-    db_rows, q_rows = split_rows(bins, split, 0), split_rows(bins, split, 1)
+def database_and_queries(shards: ShardSet, split: str) -> tuple[np.ndarray, np.ndarray]:
+    """The split's database and query rows; a ShardError when either is empty."""
+    db_rows, q_rows = split_rows(shards.bins, split, 0), split_rows(shards.bins, split, 1)
     if len(db_rows) == 0 or len(q_rows) == 0:
         raise ShardError(f"the {split} split has {len(db_rows)} database and {len(q_rows)} query bins; "
                          "evaluation needs both", path=shards.directory)
+    return db_rows, q_rows
+
+
+def resolve_phi(explicit: float | None, configured: float | None, thresholds: Mapping[str, Any]) -> float:
+    """φ in metres: the one asked for, else the run's configuration, else the shard manifest's."""
+    phi_m = explicit if explicit is not None else configured
+    if phi_m is None:
+        phi_m = float(thresholds["phi_m"])
+    if phi_m <= 0:
+        raise ConfigError(f"φ must be positive, got {phi_m:g} m")
+    return float(phi_m)
+
+
+def evaluate_shards(model: torch.nn.Module, shards: ShardSet, split: str, *, phi_m: float, ns: Sequence[int],
+                    no_positive: str, batch_size: int, device: torch.device, frames: bool = False,
+                    num_workers: int = 0, progress: bool = False) -> RecallTable:
+    """Recall@N of the split's queries against the split's database."""
+    db_rows, q_rows = database_and_queries(shards, split)
     dataset = ShardDataset(shards, frames=frames)
     db = compute_descriptors(model, dataset, db_rows, batch_size=batch_size, device=device, progress=progress,
                              desc="database", num_workers=num_workers)
     queries = compute_descriptors(model, dataset, q_rows, batch_size=batch_size, device=device, progress=progress,
                                   desc="queries", num_workers=num_workers)
+    bins = shards.bins
     xy = bins[["easting", "northing"]].to_numpy(dtype=np.float64)
     return recall_table(queries, db, xy[q_rows], xy[db_rows], bins["recording"].to_numpy()[q_rows], phi_m, ns,
                         no_positive)
+
+
+@dataclass(frozen=True)
+class RunEvaluation:
+    recalls: RecallTable
+    checkpoint: Path
+    out_dir: Path
+
+
+def evaluate_run(run_or_ckpt: Path, shard_dir: Path, split: str = "test", *, out_dir: Path | None = None,
+                 phi_m: float | None = None, no_positive: str | None = None, batch_size: int | None = None,
+                 device_name: str = "cpu", progress: bool = False) -> RunEvaluation:
+    """Recall@N of a run (best.pt, else last.pt) or checkpoint on a split of the shards, written to ``out_dir``
+    (default ``RUN/eval-SPLIT``) by :func:`write_recalls`. φ (see :func:`resolve_phi`), the handling of queries
+    without a positive and the batch size default to the run's configuration."""
+    device = torch_device(device_name)
+    shards = open_shards(shard_dir)
+    model, config, checkpoint = load_model(run_or_ckpt, shards.sensor_size, device)
+    result = evaluate_shards(model, shards, split, phi_m=resolve_phi(phi_m, config.eval.phi_m, shards.thresholds),
+                             ns=config.eval.recall_n, no_positive=no_positive or config.eval.no_positive,
+                             batch_size=batch_size or config.eval.batch_size, device=device,
+                             frames=config.model.representation == "frames", num_workers=config.train.num_workers,
+                             progress=progress)
+    if out_dir is None:
+        out_dir = (run_or_ckpt if run_or_ckpt.is_dir() else checkpoint.parent) / f"eval-{split}"
+    write_recalls(result, out_dir)
+    return RunEvaluation(result, checkpoint, out_dir)
+
+
+@dataclass(frozen=True)
+class Embedding:
+    path: Path
+    count: int  # descriptors written (bins of the split)
+    dim: int
+    checkpoint: Path
+
+
+def embed_shards(run_or_ckpt: Path, shard_dir: Path, output: Path, split: str = "all", *,
+                 batch_size: int | None = None, overwrite: bool = False, device_name: str = "cpu",
+                 progress: bool = False) -> Embedding:
+    """The descriptors of every bin of a split (``all``, ``train``, ``test``) of the shards, written to
+    ``output`` by :func:`write_embeddings`; an existing output is an OutputError unless ``overwrite``."""
+    if output.exists() and not overwrite:
+        raise OutputError("output exists", path=output)
+    device = torch_device(device_name)
+    shards = open_shards(shard_dir)
+    model, config, checkpoint = load_model(run_or_ckpt, shards.sensor_size, device)
+    rows = split_rows(shards.bins, split)
+    dataset = ShardDataset(shards, frames=config.model.representation == "frames")
+    descriptors = compute_descriptors(model, dataset, rows, batch_size=batch_size or config.eval.batch_size,
+                                      device=device, num_workers=config.train.num_workers, progress=progress,
+                                      desc="descriptors")
+    write_embeddings(output, descriptors, shards.bins.iloc[rows], checkpoint=checkpoint, crs=shards.crs,
+                     config_toml=to_toml(config))
+    return Embedding(output, len(rows), descriptors.shape[1] if len(rows) else 0, checkpoint)
 
 
 def write_embeddings(path: Path, descriptors: np.ndarray, bins: pd.DataFrame, *, checkpoint: Path, crs: str,
@@ -205,9 +283,8 @@ def write_embeddings(path: Path, descriptors: np.ndarray, bins: pd.DataFrame, *,
     t_end, easting, northing, lat, lon (one row each); written to a temporary name, then renamed."""
     import h5py
 
-    tmp = path.with_name(path.name + ".partial")
     string = h5py.string_dtype()
-    with h5py.File(tmp, "w") as h5:
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as h5:
         h5.attrs["format"] = "evvpr.descriptors"
         h5.attrs["checkpoint"] = str(checkpoint)
         h5.attrs["crs"] = crs
@@ -219,5 +296,4 @@ def write_embeddings(path: Path, descriptors: np.ndarray, bins: pd.DataFrame, *,
             h5.create_dataset(col, data=bins[col].to_numpy(dtype=np.float64))
         for col in ("split", "recording"):
             h5.create_dataset(col, data=bins[col].astype(str).to_numpy().astype(object), dtype=string)
-    os.replace(tmp, path)
     return path

@@ -7,6 +7,10 @@ cache, paper appendix), the chunk's tuples are mined from it, then trained on in
 a checkpoint stores the current chunk's mined tuples and the position in them, so a run stopped at any step
 and resumed gives the same weights as an uninterrupted one (tested on CPU).
 
+The loop reads like torchvision's reference scripts: :func:`fit` → :func:`start_or_resume` (the run's
+configuration, data, model, optimiser, restored or new) → :func:`train_one_epoch` (chunks: :func:`start_chunk`
+mines, :func:`train_steps` trains) → :func:`end_of_epoch` (validation, early stopping, checkpoints).
+
 Distributed (launched by ``torchrun``): the cache is computed sharded (each rank a strided part, then
 all-gathered), so every rank mines from the same full cache; each rank mines and trains the queries
 ``chunk[rank::world]``; the previous hard negatives and the tuples are all-gathered so that rank 0's
@@ -18,7 +22,6 @@ from __future__ import annotations
 
 import csv
 import math
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -27,17 +30,34 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.distributed as dist
 from torch import nn
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from evprep.atomic import write_text_atomic
-from evprep.errors import ConfigError, ShardError
+from evprep.atomic import atomic_path, write_text_atomic
+from evprep.errors import CheckpointError, ConfigError, OutputError, ShardError
 from evprep.shards import ShardSet
-from evvpr.checkpoint import checkpoint_config, load_checkpoint, save_checkpoint
+from evvpr.checkpoint import (
+    RunState,
+    checkpoint_config,
+    load_checkpoint,
+    restore_training,
+    save_checkpoint,
+    training_payload,
+)
 from evvpr.config import Config, apply_values, resolve_from_manifest, to_toml
-from evvpr.data import Augment, IndexSubset, ShardDataset, Tuple, TupleDataset, collate_samples, collate_tuples
+from evvpr.data import (
+    Augment,
+    IndexSubset,
+    ShardDataset,
+    TrainingTuple,
+    TupleBatch,
+    TupleDataset,
+    collate_samples,
+    collate_tuples,
+    open_shards,
+)
+from evvpr.distributed import World, barrier, close_world, gather_objects, init_world, sync_buffers, torch_device
 from evvpr.evaluate import compute_descriptors, recall_table
 from evvpr.losses import batch_loss
 from evvpr.mining import Miner, neighbours_within, plan_chunks
@@ -45,73 +65,7 @@ from evvpr.models import EventVPRNet
 
 METRIC_FIELDS = ["kind", "step", "epoch", "loss", "lr", "R@1", "R@5", "R@10", "R@20", "tuples", "skipped_queries",
                  "elapsed_s", "samples_per_s", "data_wait_s"]
-
-
-# -- distributed helpers ------------------------------------------------------------------------
-@dataclass(frozen=True)
-class World:
-    rank: int = 0
-    size: int = 1
-    local_rank: int = 0
-
-    @property
-    def distributed(self) -> bool:
-        return self.size > 1
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-
-def init_world(device_name: str) -> World:
-    """Join the process group when launched by torchrun (WORLD_SIZE > 1): gloo on CPU, nccl on CUDA."""
-    size = int(os.environ.get("WORLD_SIZE", "1"))
-    if size <= 1:
-        return World()
-    if not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if device_name == "cuda" else "gloo")
-    return World(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
-
-
-def gather_objects(world: World, obj: Any) -> list[Any]:
-    if not world.distributed:
-        return [obj]
-    out: list[Any] = [None] * world.size
-    dist.all_gather_object(out, obj)
-    return out
-
-
-def barrier(world: World) -> None:
-    if world.distributed:
-        dist.barrier()
-
-
-def sync_buffers(model: nn.Module, world: World) -> None:
-    """Copy rank 0's buffers (BatchNorm running statistics) to every rank. DDP broadcasts them before each
-    training forward, but each rank's own forward then updates them with its own batch, so after training
-    steps the ranks' eval-mode networks differ unless synchronised."""
-    if world.distributed:
-        for buffer in model.buffers():
-            dist.broadcast(buffer, src=0)
-
-
-def sharded_descriptors(model: nn.Module, dataset: ShardDataset, rows: np.ndarray, world: World, config: Config,
-                        device: torch.device, progress: bool, desc: str) -> np.ndarray:
-    """Descriptors of ``rows``, each rank computing rows[rank::world], gathered back into order."""
-    sync_buffers(model, world)
-    mine = rows[world.rank::world.size]
-    part = compute_descriptors(model, dataset, mine, batch_size=config.train.cache_batch_size, device=device,
-                               num_workers=config.train.num_workers, progress=progress and world.main, desc=desc,
-                               amp=config.train.amp)
-    if not world.distributed:
-        return part
-    parts = gather_objects(world, part)
-    dim = max(p.shape[1] for p in parts if p.size) if any(p.size for p in parts) else 0
-    out = np.empty((len(rows), dim), dtype=np.float32)
-    for r, p in enumerate(parts):
-        if p.size:
-            out[r::world.size] = p
-    return out
+RESUME_CHANGES = ("epochs", "max_steps")  # the train keys a resume may change: how long to train
 
 
 # -- the data a run needs ---------------------------------------------------------------------------
@@ -217,50 +171,56 @@ def build_optimiser(model: nn.Module, config: Config) -> tuple[torch.optim.Optim
     return optimiser, scheduler
 
 
-# -- run state ------------------------------------------------------------------------------------
-@dataclass
-class RunState:
-    epoch: int = 0
-    chunk: int = 0
-    chunk_step: int = 0  # steps of this chunk already run (the same on every rank)
-    step: int = 0
-    chunk_steps: int = 0  # steps every rank runs in this chunk
-    tuples: list[list[list[int]]] = field(default_factory=list)  # per rank: [query, positive, *negatives] rows
-    skipped: int = 0  # queries of this chunk without a violating negative
-    previous: dict[int, list[int]] = field(default_factory=dict)  # query row → previous hard-negative rows
-    best_r5: float = -1.0
-    best_epoch: int = -1
-    bad_epochs: int = 0
-    finished: bool = False
-    stop_reason: str = ""
-
-    def to_dict(self) -> dict[str, Any]:
-        return {k: getattr(self, k) for k in self.__dataclass_fields__}
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> RunState:
-        state = cls(**{k: data[k] for k in cls.__dataclass_fields__ if k in data})
-        state.previous = {int(k): list(v) for k, v in state.previous.items()}
-        return state
+def seeded_model(config: Config, sensor_size: tuple[int, int], device: torch.device) -> EventVPRNet:
+    """The network as every run starts it, seeded with train.seed (so :func:`init_run` builds the same one)."""
+    torch.manual_seed(config.train.seed)
+    return build_model(config, sensor_size).to(device)
 
 
+def write_run_config(run_dir: Path, config: Config) -> None:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(run_dir / "config.toml", to_toml(config))
+
+
+@dataclass(frozen=True)
+class InitResult:
+    checkpoint: Path
+    clusters: int
+    alpha: float
+
+
+def init_run(shard_dir: Path, run_dir: Path, config: Config, *, device_name: str = "cpu",
+             progress: bool = False) -> InitResult:
+    """``run_dir/init.pt`` (and the resolved ``config.toml``): the network as :func:`fit` starts it — the same
+    seeding and order, so its weights equal a run's step-0 weights: random backbone (or model.weights), NetVLAD
+    initialised by k-means on training database bins. The untrained baseline for evaluation."""
+    device = torch_device(device_name)
+    shards = open_shards(shard_dir)
+    config = resolve_from_manifest(config, shards.thresholds)
+    data = prepare_data(shards, config)
+    model = seeded_model(config, shards.sensor_size, device)
+    alpha = init_netvlad(model, data, config, device, progress)
+    write_run_config(run_dir, config)
+    path = run_dir / "init.pt"
+    save_checkpoint(path, {"config": config.to_dict(), "model": model.state_dict(),
+                           "sensor_size": list(shards.sensor_size), "state": {"step": 0}})
+    return InitResult(path, config.model.clusters, alpha)
+
+
+# -- the run's log --------------------------------------------------------------------------------
 class MetricsLog:
     """``metrics.csv``: appended and flushed row by row; on resume, rows after the checkpoint's step go."""
 
     def __init__(self, path: Path, resume_step: int | None, tensorboard: bool):
         self.path = path
+        kept: list[dict[str, str]] = []
         if resume_step is not None and path.exists():
             with path.open(newline="", encoding="utf-8") as f:
-                rows = [r for r in csv.DictReader(f) if int(r["step"]) <= resume_step]
-            tmp = path.with_name(path.name + ".partial")
-            with tmp.open("w", newline="", encoding="utf-8") as f:
-                writer = csv.DictWriter(f, fieldnames=METRIC_FIELDS)
-                writer.writeheader()
-                writer.writerows(rows)
-            os.replace(tmp, path)
-        else:
-            with path.open("w", newline="", encoding="utf-8") as f:
-                csv.DictWriter(f, fieldnames=METRIC_FIELDS).writeheader()
+                kept = [r for r in csv.DictReader(f) if int(r["step"]) <= resume_step]
+        with atomic_path(path) as tmp, tmp.open("w", newline="", encoding="utf-8") as f:
+            writer = csv.DictWriter(f, fieldnames=METRIC_FIELDS)
+            writer.writeheader()
+            writer.writerows(kept)
         self.writer = None
         if tensorboard:
             try:
@@ -279,7 +239,33 @@ class MetricsLog:
                     self.writer.add_scalar(f"{row['kind']}/{key}", float(row[key]), int(row["step"]))
             self.writer.flush()
 
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
 
+
+@dataclass
+class Throughput:
+    """Mean loss, samples per second and time spent waiting for data since the last train row of the log."""
+
+    loss_sum: float = 0.0
+    steps: int = 0
+    samples: int = 0
+    data_wait: float = 0.0
+    since: float = field(default_factory=time.perf_counter)
+
+    def add(self, loss: float, samples: int) -> None:
+        self.loss_sum += loss
+        self.steps += 1
+        self.samples += samples
+
+    def row(self, world_size: int) -> dict[str, float]:
+        elapsed = time.perf_counter() - self.since
+        return {"loss": self.loss_sum / max(self.steps, 1), "data_wait_s": self.data_wait,
+                "samples_per_s": self.samples * world_size / max(elapsed, 1e-9)}
+
+
+# -- one run --------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class FitResult:
     run_dir: Path
@@ -289,225 +275,288 @@ class FitResult:
     stop_reason: str
 
 
-def _payload(model: nn.Module, optimiser: torch.optim.Optimizer, scheduler: Any, state: RunState, config: Config,
-             sensor_size: tuple[int, int], world: World) -> dict[str, Any]:
-    rng = {"torch": torch.get_rng_state()}
-    if torch.cuda.is_available():
-        rng["cuda"] = torch.cuda.get_rng_state_all()  # type: ignore[assignment]
-    return {"config": config.to_dict(), "model": model.state_dict(), "optimizer": optimiser.state_dict(),
-            "scheduler": scheduler.state_dict(), "state": state.to_dict(), "rng": rng,
-            "sensor_size": list(sensor_size), "world_size": world.size}
+@dataclass
+class TrainingRun:
+    """What the loop of one run works with, in each process."""
+
+    run_dir: Path
+    config: Config
+    data: TrainData
+    world: World
+    device: torch.device
+    model: EventVPRNet
+    train_model: nn.Module  # the model, or its DistributedDataParallel wrapper
+    optimiser: torch.optim.Optimizer
+    scheduler: Any
+    state: RunState
+    metrics: MetricsLog | None  # rank 0 only
+    progress: bool
+    log: Callable[[str], None]
+    started: float = field(default_factory=time.perf_counter)
+    throughput: Throughput = field(default_factory=Throughput)
+    db_index: dict[int, int] = field(init=False)  # shard row → training database position
+    query_index: dict[int, int] = field(init=False)  # shard row → training query position
+
+    def __post_init__(self) -> None:
+        self.db_index = {int(r): i for i, r in enumerate(self.data.db_rows)}
+        self.query_index = {int(r): i for i, r in enumerate(self.data.query_rows)}
+
+    def save(self, name: str) -> None:
+        """``run_dir/name`` from rank 0 (every rank holds the same weights and, after the gathers, state)."""
+        if self.world.main:
+            save_checkpoint(self.run_dir / name, training_payload(
+                self.model, self.optimiser, self.scheduler, self.state, self.config, self.data.shards.sensor_size,
+                self.world.size))
 
 
 def fit(shard_dir: Path, run_dir: Path, config: Config | None, *, resume: bool = False,
-        resume_changes: dict[str, Any] | None = None, device_name: str = "cpu", progress: bool = True,
-        log: Callable[[str], None] = lambda line: None) -> FitResult:
+        resume_changes: dict[str, Any] | None = None, changes_origin: str = "resume changes",
+        device_name: str = "cpu", progress: bool = True, log: Callable[[str], None] = lambda line: None) -> FitResult:
     """Train a new run in ``run_dir`` with ``config``, or resume it (``resume=True``: the run's own
-    configuration, with ``resume_changes`` — only ``epochs`` and ``max_steps`` — applied to its train section)."""
-    if device_name == "cuda" and not torch.cuda.is_available():
-        raise ConfigError("--device cuda, but torch sees no CUDA device")
+    configuration, with ``resume_changes`` — only ``epochs`` and ``max_steps`` — applied to its train section;
+    ``changes_origin`` names where they came from in error messages)."""
+    torch_device(device_name)  # refuse a missing GPU before joining a process group
     world = init_world(device_name)
     if not world.main:
         log = lambda line: None  # noqa: E731 - one process speaks for the run
     try:
-        return _fit(shard_dir, run_dir, config, resume, resume_changes, device_name, progress, log, world)
+        run = start_or_resume(shard_dir, Path(run_dir), config, resume=resume, resume_changes=resume_changes,
+                              changes_origin=changes_origin, device_name=device_name, progress=progress, log=log,
+                              world=world)
+        if run.state.finished:
+            log(f"run already finished ({run.state.stop_reason}); nothing to do")
+            return FitResult(run.run_dir, run.state.step, run.state.epoch, run.state.best_r5, run.state.stop_reason)
+        return train_epochs(run)
     finally:
-        if world.distributed and dist.is_initialized():
-            dist.destroy_process_group()
+        close_world(world)
 
 
-def _fit(shard_dir: Path, run_dir: Path, config: Config | None, resume: bool, resume_changes: dict[str, Any] | None,
-         device_name: str, progress: bool, log: Callable[[str], None], world: World) -> FitResult:
-    device = torch.device(f"cuda:{world.local_rank}" if device_name == "cuda" else "cpu")
-    if device.type == "cuda":
-        torch.cuda.set_device(device)
-    run_dir = Path(run_dir)
+def train_epochs(run: TrainingRun) -> FitResult:
+    """Epochs until train.epochs, early stopping or train.max_steps; every process runs the same loop."""
+    state = run.state
+    while state.epoch < run.config.train.epochs:
+        epoch = train_one_epoch(run)
+        if not epoch.complete:
+            run.save("last.pt")  # stopped inside the epoch: a resume continues there
+            break
+        end_of_epoch(run, epoch.losses)
+        if state.finished or epoch.stopped:
+            break
+    if run.metrics is not None:
+        run.metrics.close()
+    barrier(run.world)
+    return FitResult(run.run_dir, state.step, state.epoch, state.best_r5, state.stop_reason or "stopped")
+
+
+def run_config(run_dir: Path, config: Config | None, resume: bool, resume_changes: dict[str, Any] | None,
+               changes_origin: str) -> tuple[Config, dict[str, Any] | None]:
+    """The configuration of the run and, when resuming, its last.pt."""
     last_path = run_dir / "last.pt"
-    checkpoint = None
     if resume:
         if not last_path.is_file():
-            raise ConfigError("nothing to resume: the run directory has no last.pt", path=run_dir)
+            raise CheckpointError("nothing to resume: the run directory has no last.pt", path=run_dir)
         checkpoint = load_checkpoint(last_path)
         saved = checkpoint_config(checkpoint)
         # only how long to train may change on resume; everything else is the run's own configuration
         changes = dict(resume_changes or {})
-        unknown = set(changes) - {"epochs", "max_steps"}
+        unknown = set(changes) - set(RESUME_CHANGES)
         if unknown:
             raise ConfigError(f"only train.epochs and train.max_steps may change on resume, not train.{min(unknown)}")
-        config = apply_values(saved, {"train": changes}, origin="--set") if changes else saved
-    elif config is None:
+        return (apply_values(saved, {"train": changes}, origin=changes_origin) if changes else saved), checkpoint
+    if config is None:
         raise ValueError("a new run needs a configuration")
-    elif last_path.exists():
-        raise ConfigError("the run directory already has a checkpoint; pass --resume to continue it or choose "
-                          "another --out", path=run_dir)
+    if last_path.exists():
+        raise OutputError("the run directory already has a checkpoint", path=run_dir)
+    return config, None
 
-    shards = ShardSet(shard_dir, verify=world.main)
+
+def start_or_resume(shard_dir: Path, run_dir: Path, config: Config | None, *, resume: bool,
+                    resume_changes: dict[str, Any] | None, changes_origin: str, device_name: str, progress: bool,
+                    log: Callable[[str], None], world: World) -> TrainingRun:
+    """Everything a run needs, restored from its last.pt, or new: the resolved config.toml written, the network
+    seeded (random backbone or model.weights) and NetVLAD initialised by k-means."""
+    device = torch_device(device_name, world.local_rank)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    config, checkpoint = run_config(run_dir, config, resume, resume_changes, changes_origin)
+    shards = open_shards(shard_dir, verify=world.main)
     barrier(world)
     config = resolve_from_manifest(config, shards.thresholds)
     data = prepare_data(shards, config)
     if world.main:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(run_dir / "config.toml", to_toml(config))
-
-    torch.manual_seed(config.train.seed)
-    model = build_model(config, shards.sensor_size).to(device)
-    state = RunState()
+        write_run_config(run_dir, config)
+    model = seeded_model(config, shards.sensor_size, device)
     optimiser, scheduler = build_optimiser(model, config)
     if checkpoint is not None:
-        model.load_state_dict(checkpoint["model"])
-        optimiser.load_state_dict(checkpoint["optimizer"])
-        scheduler.load_state_dict(checkpoint["scheduler"])
-        state = RunState.from_dict(checkpoint["state"])
-        torch.set_rng_state(checkpoint["rng"]["torch"])
-        if "cuda" in checkpoint["rng"] and torch.cuda.is_available():
-            torch.cuda.set_rng_state_all(checkpoint["rng"]["cuda"])
-        if checkpoint.get("world_size") != world.size and state.tuples:
-            # the stored tuples were split for another number of processes: mine this chunk again
-            state.tuples, state.chunk_step, state.chunk_steps = [], 0, 0
+        state = restore_training(checkpoint, model, optimiser, scheduler, world.size)
         log(f"resumed {run_dir} at step {state.step} ({state.epoch} epochs done)")
-    elif world.main:
-        alpha = init_netvlad(model, data, config, device, progress)
-        log(f"NetVLAD initialised by k-means: K = {config.model.clusters}, alpha = {alpha:.2f}")
+    else:
+        state = RunState()
+        if world.main:
+            alpha = init_netvlad(model, data, config, device, progress)
+            log(f"NetVLAD initialised by k-means: K = {config.model.clusters}, alpha = {alpha:.2f}")
     train_model: nn.Module = model
     if world.distributed:
         train_model = nn.parallel.DistributedDataParallel(
             model, device_ids=[device.index] if device.type == "cuda" else None)
-    metrics = MetricsLog(run_dir / "metrics.csv", state.step if checkpoint else None,
+    metrics = MetricsLog(run_dir / "metrics.csv", state.step if checkpoint is not None else None,
                          config.train.tensorboard) if world.main else None
+    return TrainingRun(run_dir, config, data, world, device, model, train_model, optimiser, scheduler, state,
+                       metrics, progress, log)
 
-    def save(name: str) -> None:
-        if world.main:
-            save_checkpoint(run_dir / name, _payload(model, optimiser, scheduler, state, config, shards.sensor_size,
-                                                     world))
 
-    if state.finished:
-        log(f"run already finished ({state.stop_reason}); nothing to do")
-        return FitResult(run_dir, state.step, state.epoch, state.best_r5, state.stop_reason)
+# -- an epoch -------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class EpochProgress:
+    losses: list[float]  # of the steps this process ran in the epoch
+    stopped: bool  # train.max_steps was reached
+    complete: bool  # every chunk of the epoch is trained
 
-    t = config.train
-    mining = config.mining
-    amp = t.amp and device.type == "cuda"
-    db_index = {int(r): i for i, r in enumerate(data.db_rows)}
-    query_index = {int(r): i for i, r in enumerate(data.query_rows)}
-    started = time.perf_counter()
-    loss_sum, loss_count, samples_done, data_wait = 0.0, 0, 0, 0.0
-    window_start = time.perf_counter()
-    stop = False
 
-    while state.epoch < t.epochs and not stop:
-        epoch_rng = np.random.default_rng([t.seed, state.epoch])
-        order = epoch_rng.permutation(data.query_rows)
-        if t.queries_per_epoch:
-            order = order[:t.queries_per_epoch]
-        chunks = plan_chunks(order, mining.cache_refresh)
-        bar = tqdm(total=sum(math.ceil(len(c) / world.size) for c in chunks), desc=f"epoch {state.epoch + 1}",
-                   disable=not (progress and world.main), unit="query", leave=False)
-        epoch_losses: list[float] = []
-        while state.chunk < len(chunks):
-            chunk = chunks[state.chunk]
+def train_one_epoch(run: TrainingRun) -> EpochProgress:
+    """The epoch's queries in a seeded order, chunk by chunk from ``state.chunk`` on (mined, then trained)."""
+    t, state = run.config.train, run.state
+    order = np.random.default_rng([t.seed, state.epoch]).permutation(run.data.query_rows)
+    if t.queries_per_epoch:
+        order = order[:t.queries_per_epoch]
+    chunks = plan_chunks(order, run.config.mining.cache_refresh)
+    losses: list[float] = []
+    stopped = False
+    with tqdm(total=sum(math.ceil(len(c) / run.world.size) for c in chunks), desc=f"epoch {state.epoch + 1}",
+              disable=not (run.progress and run.world.main), unit="query", leave=False) as bar:
+        while state.chunk < len(chunks) and not stopped:
             if not state.tuples:
-                state.tuples, state.skipped = _mine_chunk(model, data, chunk, db_index, query_index, state, config,
-                                                          world, device, progress)
-                local = len(state.tuples[world.rank])
-                steps = math.ceil(local / t.batch_size)
-                if world.distributed:
-                    counts = gather_objects(world, steps)
-                    steps = min(counts)
-                state.chunk_steps, state.chunk_step = steps, 0
-                save("last.pt")
-            mine_tuples = [Tuple(r[0], r[1], tuple(r[2:])) for r in state.tuples[world.rank]]
-            end = min(len(mine_tuples), state.chunk_steps * t.batch_size)
-            start = state.chunk_step * t.batch_size
-            jitter = Augment(t.augment_shift_px, t.augment_drop)
-            tuples = TupleDataset(data.dataset, mine_tuples[start:end], jitter,
-                                  seed=[t.seed, state.epoch, state.chunk, world.rank], first=start)
-            loader = DataLoader(tuples, batch_size=t.batch_size,
-                                shuffle=False, num_workers=t.num_workers, collate_fn=collate_tuples)
-            train_model.train()
-            fetch_start = time.perf_counter()
-            for tuple_batch in loader:
-                data_wait += time.perf_counter() - fetch_start
-                batch = tuple_batch.batch.to(device)
-                with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=amp):
-                    descriptors = train_model(batch)
-                loss = batch_loss(descriptors.float(), tuple_batch.negatives, mining.margin, mining.distance)
-                optimiser.zero_grad(set_to_none=True)
-                loss.backward()
-                if t.grad_clip > 0:
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), t.grad_clip)
-                optimiser.step()
-                state.step += 1
-                state.chunk_step += 1
-                bar.update(len(tuple_batch.negatives))
-                loss_sum += float(loss.detach())
-                loss_count += 1
-                epoch_losses.append(float(loss.detach()))
-                samples_done += batch.batch_size
-                if world.main and metrics is not None and state.step % t.log_every == 0:
-                    elapsed = time.perf_counter() - window_start
-                    metrics.write({"kind": "train", "step": state.step, "epoch": state.epoch + 1,
-                                   "loss": loss_sum / max(loss_count, 1), "lr": optimiser.param_groups[0]["lr"],
-                                   "tuples": len(mine_tuples), "skipped_queries": state.skipped,
-                                   "elapsed_s": time.perf_counter() - started,
-                                   "samples_per_s": samples_done * world.size / max(elapsed, 1e-9),
-                                   "data_wait_s": data_wait})
-                    loss_sum, loss_count, samples_done, data_wait = 0.0, 0, 0, 0.0
-                    window_start = time.perf_counter()
-                if t.checkpoint_every and state.step % t.checkpoint_every == 0:
-                    save("last.pt")
-                if t.max_steps and state.step >= t.max_steps:
-                    stop = True
-                    break
-                fetch_start = time.perf_counter()
-            if stop:
-                # the chunk is finished if every planned step ran; else resume continues inside it
-                if state.chunk_step >= state.chunk_steps:
-                    state.chunk, state.tuples, state.chunk_step = state.chunk + 1, [], 0
-                state.stop_reason = f"max_steps = {t.max_steps} reached"
-                break
-            state.chunk, state.tuples, state.chunk_step = state.chunk + 1, [], 0
-        bar.close()
-        if stop and state.chunk < len(chunks):
-            save("last.pt")
-            break
-        # the epoch is complete
-        scheduler.step()
-        epoch_loss = float(np.mean(epoch_losses)) if epoch_losses else float("nan")
-        recalls = _validate(model, data, config, world, device, progress)
-        state.epoch += 1
-        state.chunk = 0
-        lr = scheduler.get_last_lr()[0]
-        line = f"epoch {state.epoch}/{t.epochs}: step {state.step}, loss {epoch_loss:.4f}, lr {lr:.2e}"
-        if recalls is not None:
-            improved = recalls[5] > state.best_r5
-            if improved:
-                state.best_r5, state.best_epoch, state.bad_epochs = recalls[5], state.epoch, 0
-            else:
-                state.bad_epochs += 1
-            line += ", val " + " ".join(f"R@{n} {v:.2f}" for n, v in recalls.items())
-            if metrics is not None:
-                metrics.write({"kind": "val", "step": state.step, "epoch": state.epoch, "lr": lr,
-                               **{f"R@{n}": v for n, v in recalls.items()},
-                               "elapsed_s": time.perf_counter() - started})
-            if t.patience and state.bad_epochs >= t.patience:
-                state.finished, state.stop_reason = True, f"early stop: no better R@5 for {t.patience} epochs"
-            if improved:
-                save("best.pt")
-        else:
-            save("best.pt")  # without validation the latest epoch is the best we know
-        if state.epoch >= t.epochs and not state.finished:
-            state.finished, state.stop_reason = True, f"{t.epochs} epochs done"
-        save("last.pt")
-        log(line)
-        if state.finished:
-            log(state.stop_reason)
-            break
-        if stop:
-            break
-    if metrics is not None and metrics.writer is not None:
-        metrics.writer.close()
-    barrier(world)
-    return FitResult(run_dir, state.step, state.epoch, state.best_r5, state.stop_reason or "stopped")
+                start_chunk(run, chunks[state.chunk])
+            stopped = train_steps(run, bar, losses)
+            # a chunk is done when every planned step ran; else a resume continues inside it
+            if not stopped or state.chunk_step >= state.chunk_steps:
+                state.next_chunk()
+    if stopped:
+        state.stop_reason = f"max_steps = {t.max_steps} reached"
+    return EpochProgress(losses, stopped, complete=state.chunk >= len(chunks))
+
+
+def start_chunk(run: TrainingRun, chunk: np.ndarray) -> None:
+    """Mine the chunk's tuples from a fresh cache and fix the number of steps every rank runs; checkpointed, so
+    that a resume trains on exactly these tuples."""
+    state = run.state
+    state.tuples, state.skipped = _mine_chunk(run.model, run.data, chunk, run.db_index, run.query_index, state,
+                                              run.config, run.world, run.device, run.progress)
+    steps = math.ceil(len(state.tuples[run.world.rank]) / run.config.train.batch_size)
+    if run.world.distributed:
+        steps = min(gather_objects(run.world, steps))  # DDP: every rank the same number of steps
+    state.chunk_steps, state.chunk_step = steps, 0
+    run.save("last.pt")
+
+
+def train_steps(run: TrainingRun, bar: tqdm, epoch_losses: list[float]) -> bool:
+    """The step loop: this rank's tuples of the current chunk from ``state.chunk_step`` on, with the log rows
+    and periodic checkpoints. True when train.max_steps stopped it."""
+    t, state = run.config.train, run.state
+    own_tuples = [TrainingTuple(r[0], r[1], tuple(r[2:])) for r in state.tuples[run.world.rank]]
+    start, end = state.chunk_step * t.batch_size, min(len(own_tuples), state.chunk_steps * t.batch_size)
+    tuples = TupleDataset(run.data.dataset, own_tuples[start:end], Augment(t.augment_shift_px, t.augment_drop),
+                          seed=[t.seed, state.epoch, state.chunk, run.world.rank], first=start)
+    loader = DataLoader(tuples, batch_size=t.batch_size, shuffle=False, num_workers=t.num_workers,
+                        collate_fn=collate_tuples)
+    run.train_model.train()
+    fetch_start = time.perf_counter()
+    for tuple_batch in loader:
+        run.throughput.data_wait += time.perf_counter() - fetch_start
+        loss = train_step(run, tuple_batch)
+        state.step += 1
+        state.chunk_step += 1
+        bar.update(len(tuple_batch.negatives))
+        epoch_losses.append(loss)
+        run.throughput.add(loss, tuple_batch.batch.batch_size)
+        if run.metrics is not None and state.step % t.log_every == 0:
+            run.metrics.write({"kind": "train", "step": state.step, "epoch": state.epoch + 1,
+                               "lr": run.optimiser.param_groups[0]["lr"], "tuples": len(own_tuples),
+                               "skipped_queries": state.skipped, "elapsed_s": time.perf_counter() - run.started,
+                               **run.throughput.row(run.world.size)})
+            run.throughput = Throughput()
+        if t.checkpoint_every and state.step % t.checkpoint_every == 0:
+            run.save("last.pt")
+        if t.max_steps and state.step >= t.max_steps:
+            return True
+        fetch_start = time.perf_counter()
+    return False
+
+
+def train_step(run: TrainingRun, tuple_batch: TupleBatch) -> float:
+    """One optimiser step on a batch of tuples (bfloat16 autocast on CUDA with train.amp); returns its loss."""
+    t, mining = run.config.train, run.config.mining
+    batch = tuple_batch.batch.to(run.device)
+    with torch.autocast(device_type=run.device.type, dtype=torch.bfloat16, enabled=t.amp and run.device.type == "cuda"):
+        descriptors = run.train_model(batch)
+    loss = batch_loss(descriptors.float(), tuple_batch.negatives, mining.margin, mining.distance)
+    run.optimiser.zero_grad(set_to_none=True)
+    loss.backward()
+    if t.grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_(run.model.parameters(), t.grad_clip)
+    run.optimiser.step()
+    return float(loss.detach())
+
+
+def end_of_epoch(run: TrainingRun, losses: list[float]) -> None:
+    """Scheduler step, validation, early stopping, best.pt and last.pt, and the epoch's line in the log."""
+    t, state = run.config.train, run.state
+    run.scheduler.step()
+    epoch_loss = float(np.mean(losses)) if losses else float("nan")
+    recalls = _validate(run.model, run.data, run.config, run.world, run.device, run.progress)
+    state.epoch += 1
+    state.chunk = 0
+    lr = run.scheduler.get_last_lr()[0]
+    line = f"epoch {state.epoch}/{t.epochs}: step {state.step}, loss {epoch_loss:.4f}, lr {lr:.2e}"
+    if recalls is not None:
+        line += ", val " + " ".join(f"R@{n} {v:.2f}" for n, v in recalls.items())
+        record_validation(run, recalls, lr)
+    else:
+        run.save("best.pt")  # without validation the latest epoch is the best we know
+    if state.epoch >= t.epochs and not state.finished:
+        state.finished, state.stop_reason = True, f"{t.epochs} epochs done"
+    run.save("last.pt")
+    run.log(line)
+    if state.finished:
+        run.log(state.stop_reason)
+
+
+def record_validation(run: TrainingRun, recalls: dict[int, float], lr: float) -> None:
+    """Log the recalls; best.pt when R@5 improved, an early stop after train.patience epochs without."""
+    t, state = run.config.train, run.state
+    improved = recalls[5] > state.best_r5
+    if improved:
+        state.best_r5, state.best_epoch, state.bad_epochs = recalls[5], state.epoch, 0
+    else:
+        state.bad_epochs += 1
+    if run.metrics is not None:
+        run.metrics.write({"kind": "val", "step": state.step, "epoch": state.epoch, "lr": lr,
+                           **{f"R@{n}": v for n, v in recalls.items()},
+                           "elapsed_s": time.perf_counter() - run.started})
+    if t.patience and state.bad_epochs >= t.patience:
+        state.finished, state.stop_reason = True, f"early stop: no better R@5 for {t.patience} epochs"
+    if improved:
+        run.save("best.pt")
+
+
+# -- cache, mining and validation ---------------------------------------------------------------------
+def sharded_descriptors(model: nn.Module, dataset: ShardDataset, rows: np.ndarray, world: World, config: Config,
+                        device: torch.device, progress: bool, desc: str) -> np.ndarray:
+    """Descriptors of ``rows``, each rank computing rows[rank::world], gathered back into order."""
+    sync_buffers(model, world)
+    own_rows = rows[world.rank::world.size]
+    part = compute_descriptors(model, dataset, own_rows, batch_size=config.train.cache_batch_size, device=device,
+                               num_workers=config.train.num_workers, progress=progress and world.main, desc=desc,
+                               amp=config.train.amp)
+    if not world.distributed:
+        return part
+    parts = gather_objects(world, part)
+    dim = max(p.shape[1] for p in parts if p.size) if any(p.size for p in parts) else 0
+    out = np.empty((len(rows), dim), dtype=np.float32)
+    for r, p in enumerate(parts):
+        if p.size:
+            out[r::world.size] = p
+    return out
 
 
 def _mine_chunk(model: nn.Module, data: TrainData, chunk: np.ndarray, db_index: dict[int, int],
@@ -519,11 +568,11 @@ def _mine_chunk(model: nn.Module, data: TrainData, chunk: np.ndarray, db_index: 
     mining = config.mining
     assert mining.random_negatives is not None and mining.hard_negatives is not None
     db_desc = sharded_descriptors(model, data.dataset, data.db_rows, world, config, device, progress, "cache: database")
-    my_queries = chunk[world.rank::world.size]
-    q_desc = compute_descriptors(model, data.dataset, my_queries, batch_size=config.train.cache_batch_size,
+    own_queries = chunk[world.rank::world.size]
+    q_desc = compute_descriptors(model, data.dataset, own_queries, batch_size=config.train.cache_batch_size,
                                  device=device, num_workers=config.train.num_workers,
                                  progress=progress and world.main, desc="cache: queries", amp=config.train.amp)
-    positions = [query_index[int(r)] for r in my_queries]
+    positions = [query_index[int(r)] for r in own_queries]
     previous = {query_index[q]: np.array([db_index[r] for r in rows], dtype=np.int64)
                 for q, rows in state.previous.items() if q in query_index}
     miner = Miner(data.positives, data.not_negatives, len(data.db_rows),
@@ -559,5 +608,5 @@ def _validate(model: EventVPRNet, data: TrainData, config: Config, world: World,
     table = recall_table(queries, db, xy[data.val_query_rows], xy[data.val_db_rows],
                          ["val"] * len(data.val_query_rows), config.eval.phi_m, (1, 5, 10, 20),
                          config.eval.no_positive)
-    row = table.table[table.table["recording"] == "all"].iloc[0]
+    row = table.overall
     return {n: float(row[f"R@{n}"]) for n in (1, 5, 10, 20)}

@@ -26,7 +26,7 @@ from torch.utils.data import DataLoader
 
 from evprep.shards import ShardSet
 from evvpr.config import load_config, resolve_from_manifest
-from evvpr.data import Tuple, TupleDataset, collate_tuples
+from evvpr.data import TrainingTuple, TupleDataset, collate_tuples
 from evvpr.losses import batch_loss
 from evvpr.train import build_model, build_optimiser, prepare_data
 
@@ -57,10 +57,10 @@ def run(args: argparse.Namespace, shard_dir: Path) -> None:
     rng = np.random.default_rng(0)
     n_neg = config.mining.hard_negatives or 1
 
-    def random_tuple() -> Tuple:
+    def random_tuple() -> TrainingTuple:
         q = int(rng.integers(len(data.query_rows)))
         pos = data.db_rows[int(rng.choice(data.positives[q]))]
-        return Tuple(int(data.query_rows[q]), int(pos), tuple(int(r) for r in rng.choice(data.db_rows, n_neg)))
+        return TrainingTuple(int(data.query_rows[q]), int(pos), tuple(int(r) for r in rng.choice(data.db_rows, n_neg)))
 
     n_data = args.data_batches or 5 * args.steps
     tuples = [random_tuple() for _ in range(max(n_data, args.steps + 2) * t.batch_size)]

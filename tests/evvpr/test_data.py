@@ -7,7 +7,7 @@ from evvpr.data import (
     Augment,
     Sample,
     ShardDataset,
-    Tuple,
+    TrainingTuple,
     TupleDataset,
     bin_to_events,
     collate_samples,
@@ -53,7 +53,7 @@ def test_shard_dataset_reads_bins(tiny_shards):
     width, height = shards.sensor_size
     assert sample.events[:, 0].max() < width and sample.events[:, 1].max() < height
     assert sample.frame is not None and sample.frame.shape == (height, width) and sample.frame.max() <= 1.0
-    items = TupleDataset(ds, [Tuple(0, 1, (2, 3))])[0]
+    items = TupleDataset(ds, [TrainingTuple(0, 1, (2, 3))])[0]
     assert [s.index for s in items] == [0, 1, 2, 3]
 
 
@@ -108,7 +108,7 @@ def test_augment_drop_keeps_about_the_rest_and_inactive_augment_is_identity(tiny
     assert 14_500 < len(out.events) < 15_500
     assert not Augment().active and Augment(drop=0.1).active and Augment(shift_px=1).active
     dataset = ShardDataset(ShardSet(tiny_shards))
-    tuples = [Tuple(0, 1, (2, 3))]
+    tuples = [TrainingTuple(0, 1, (2, 3))]
     plain = TupleDataset(dataset, tuples, Augment())[0]
     again = TupleDataset(dataset, tuples)[0]
     for a, b in zip(plain, again, strict=True):
@@ -117,7 +117,7 @@ def test_augment_drop_keeps_about_the_rest_and_inactive_augment_is_identity(tiny
 
 def test_augmented_tuples_are_reproducible_by_position_in_the_chunk(tiny_shards):
     dataset = ShardDataset(ShardSet(tiny_shards))
-    tuples = [Tuple(0, 1, (2,)), Tuple(3, 4, (5,)), Tuple(6, 7, (8,))]
+    tuples = [TrainingTuple(0, 1, (2,)), TrainingTuple(3, 4, (5,)), TrainingTuple(6, 7, (8,))]
     aug = Augment(shift_px=5, drop=0.2)
     whole = TupleDataset(dataset, tuples, aug, seed=[0, 1, 2, 0])
     resumed = TupleDataset(dataset, tuples[2:], aug, seed=[0, 1, 2, 0], first=2)

@@ -1,0 +1,22 @@
+"""evvpr's own exceptions: precise subclasses of evprep's hierarchy (evprep/errors.py), so that one handler
+reports every library error, and a command can add the advice that only it knows (which flag to pass)."""
+
+from __future__ import annotations
+
+from evprep.errors import ConfigError, ShardError
+
+
+class DeviceError(ConfigError):
+    """The device asked for is not available to torch."""
+
+    def __init__(self, device: str, message: str):
+        super().__init__(message, where=f"device {device}")
+        self.device = device
+
+
+class MismatchError(ConfigError):
+    """Results to be compared were evaluated with different φ or on different queries."""
+
+
+class MissingFramesError(ShardError):
+    """The shards have no intensity frames, and the method asked for needs them."""
