@@ -7,11 +7,11 @@ from pathlib import Path
 import click
 
 from evprep.cli.common import ErrorReportingGroup, quiet_option
+from evprep.errors import ConfigError
+from evvpr.cli_common import advice, echo_recalls
 
 
 def _size(text: str) -> tuple[int, int]:
-    from evprep.errors import ConfigError
-
     parts = text.lower().split("x")
     if len(parts) != 2 or not all(p.isdigit() and int(p) > 0 for p in parts):
         raise ConfigError(f"expected WIDTHxHEIGHT, e.g. 32x24, got {text!r}", where="--size")
@@ -50,11 +50,9 @@ def seqslam_cmd(shards: Path, out_dir: Path | None, split: str, source: str, siz
                 contrast_window: int, sequence_length: int, v_min: float, v_max: float, v_steps: int,
                 phi: float | None, no_positive: str, quiet: bool) -> None:
     """SeqSLAM on a split of SHARDS: Recall@1/5/10/20 with the same φ and queries as `evvpr eval`."""
-    from evprep.errors import ConfigError, ShardError
-    from evprep.shards import ShardSet
     from evvpr.baselines.seqslam import SeqSLAMConfig
-    from evvpr.baselines.seqslam_eval import evaluate_seqslam, write_settings
-    from evvpr.evaluate import write_recalls
+    from evvpr.baselines.seqslam_eval import run_seqslam
+    from evvpr.errors import MissingFramesError
 
     if not 0 < v_min <= v_max:
         raise ConfigError(f"the velocity range needs 0 < --v-min <= --v-max, got {v_min:g} and {v_max:g}")
@@ -62,21 +60,11 @@ def seqslam_cmd(shards: Path, out_dir: Path | None, split: str, source: str, siz
         raise ConfigError(f"--phi must be positive, got {phi:g}")
     config = SeqSLAMConfig(size=_size(size), patch=patch, metric=metric, contrast_window=contrast_window,
                            sequence_length=sequence_length, v_min=v_min, v_max=v_max, v_steps=v_steps)
-    if not shards.is_dir():
-        raise ShardError("no such shard directory", path=shards)
-    shard_set = ShardSet(shards)
-    phi_m = phi if phi is not None else float(shard_set.thresholds["phi_m"])
-    result = evaluate_seqslam(shard_set, split, config, source=source, phi_m=phi_m, ns=(1, 5, 10, 20),
-                              no_positive=no_positive, progress=not quiet)
     out_dir = out_dir or Path("runs") / f"seqslam-{source}-{split}"
-    write_recalls(result, out_dir)
-    write_settings(out_dir, config, shards=shards, split=split, source=source)
-    click.echo(result.table.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
-    overall = result.table[result.table["recording"] == "all"].iloc[0]
-    handling = "counted as misses" if no_positive == "keep" else "left out"
-    click.echo(f"SeqSLAM ({source}, L = {sequence_length}) on {split}: {int(overall['queries'])} queries, "
-               f"{int(overall['without_positive'])} without a database bin within {phi_m:g} m ({handling}); "
-               f"wrote {out_dir}")
+    with advice((MissingFramesError, " (split with --frames); use --input events")):
+        result = run_seqslam(shards, out_dir, split, config, source=source, phi_m=phi, no_positive=no_positive,
+                             progress=not quiet)
+    echo_recalls(result, f"SeqSLAM ({source}, L = {sequence_length}) on {split}", out_dir)
 
 
 @click.command("compare")
@@ -96,19 +84,19 @@ def seqslam_cmd(shards: Path, out_dir: Path | None, split: str, source: str, siz
 def compare_cmd(runs: tuple[str, ...], seqslam_dirs: tuple[str, ...], prefix: Path, split: str,
                 groups: tuple[str, ...], chart: Path | None, title: str, allow_mismatch: bool) -> None:
     """Per-recording Recall@N of several runs (RUN or LABEL=RUN) in the paper's Table 3 layout."""
-    from evprep.errors import ConfigError
-    from evvpr.compare import bar_chart, compare, load_result, markdown, wide, write_comparison
+    from evvpr.compare import compare_inputs, markdown, wide
+    from evvpr.errors import MismatchError
 
+    if not runs and not seqslam_dirs:
+        raise ConfigError("nothing to compare: give at least one run or --seqslam folder")
     parsed = []
     for g in groups:
         label, sep, pattern = g.partition("=")
         if not sep or not label or not pattern:
             raise ConfigError(f"expected LABEL=GLOB, got {g!r}", where="--group")
         parsed.append((label, pattern))
-    results = [load_result(r, split) for r in runs] + [load_result(s, split) for s in seqslam_dirs]
-    long = compare(results, parsed, allow_mismatch)
-    written = write_comparison(long, prefix)
-    if chart is not None:
-        written.append(bar_chart(long, chart, title))
+    with advice((MismatchError, "; pass --allow-mismatch to compare anyway")):
+        long, written = compare_inputs(runs, seqslam_dirs, prefix, split=split, groups=parsed,
+                                       allow_mismatch=allow_mismatch, chart=chart, title=title)
     click.echo(markdown(wide(long, "R@1"), "Recall@1 (%)"))
     click.echo("wrote " + ", ".join(str(p) for p in written))

@@ -19,6 +19,7 @@ import pandas as pd
 
 from evprep.atomic import atomic_path, write_text_atomic
 from evprep.errors import ConfigError, FormatError
+from evvpr.errors import MismatchError
 
 
 @dataclass(frozen=True)
@@ -92,30 +93,44 @@ def group_recordings(result: MethodResult, groups: Sequence[tuple[str, str]]) ->
 
 def compare(results: Sequence[MethodResult], groups: Sequence[tuple[str, str]] = (),
             allow_mismatch: bool = False) -> pd.DataFrame:
-    """Long table: method, recording, queries, without_positive, R@N ... (recordings in first-seen order)."""
+    """Long table: method, recording, queries, without_positive, R@N ... (recordings in first-seen order).
+    Inputs evaluated with different φ or on different queries are a MismatchError unless ``allow_mismatch``."""
     if not results:
-        raise ConfigError("nothing to compare: give at least one run or --seqslam folder")
+        raise ConfigError("nothing to compare: no results given")
     labels = [r.label for r in results]
     if len(set(labels)) != len(labels):
         raise ConfigError(f"two inputs have the same label ({', '.join(labels)}); name them LABEL=PATH")
     if not allow_mismatch:
         phis = {r.phi_m for r in results}
         if len(phis) > 1:
-            raise ConfigError("the inputs were evaluated with different φ ("
-                              + ", ".join(f"{r.label} {r.phi_m:g} m" for r in results)
-                              + "); pass --allow-mismatch to compare anyway")
+            raise MismatchError("the inputs were evaluated with different φ ("
+                                + ", ".join(f"{r.label} {r.phi_m:g} m" for r in results) + ")")
         counts = {r.label: dict(zip(r.table["recording"], r.table["queries"], strict=True)) for r in results}
         first = results[0].label
         for label, c in counts.items():
             if c != counts[first]:
-                raise ConfigError(f"{label} and {first} were evaluated on different queries (per-recording counts "
-                                  "differ); pass --allow-mismatch to compare anyway")
+                raise MismatchError(f"{label} and {first} were evaluated on different queries (per-recording "
+                                    "counts differ)")
     parts = []
     for r in results:
         table = group_recordings(r, groups) if groups else r.table
         parts.append(table.assign(method=r.label, phi_m=r.phi_m))
     long = pd.concat(parts, ignore_index=True)
     return long[["method", "recording", "queries", "without_positive", *recall_columns(long), "phi_m"]]
+
+
+def compare_inputs(runs: Sequence[str], seqslam_dirs: Sequence[str], prefix: Path, *, split: str = "test",
+                   groups: Sequence[tuple[str, str]] = (), allow_mismatch: bool = False, chart: Path | None = None,
+                   title: str = "") -> tuple[pd.DataFrame, list[Path]]:
+    """Load every input (``PATH`` or ``LABEL=PATH`` of a run or evaluation folder, then SeqSLAM output folders),
+    compare them (:func:`compare`) and write the tables (:func:`write_comparison`) and, with ``chart``, the bar
+    chart. Returns the long table and the files written."""
+    results = [load_result(spec, split) for spec in [*runs, *seqslam_dirs]]
+    long = compare(results, groups, allow_mismatch)
+    written = write_comparison(long, prefix)
+    if chart is not None:
+        written.append(bar_chart(long, chart, title))
+    return long, written
 
 
 def wide(long: pd.DataFrame, column: str = "R@1") -> pd.DataFrame:

@@ -17,7 +17,16 @@ from evprep.errors import ConfigError, ShardError
 from evprep.export import count_image
 from evprep.shards import ShardSet
 from evvpr.baselines.seqslam import SeqSLAMConfig, seqslam_rank
-from evvpr.evaluate import RecallTable, ranked_recall_table, split_rows
+from evvpr.data import open_shards
+from evvpr.errors import MissingFramesError
+from evvpr.evaluate import (
+    RecallTable,
+    database_and_queries,
+    ranked_recall_table,
+    resolve_phi,
+    split_rows,
+    write_recalls,
+)
 
 
 def bin_images(shards: ShardSet, rows: np.ndarray, source: str, progress: bool = False,
@@ -43,12 +52,12 @@ def continuous_segments(centre_s: np.ndarray, recordings: np.ndarray, rows: np.n
     test bins are several disjoint stretches of road: a sequence must not run across the jump."""
     labels = recordings.astype(object).copy()
     for name in np.unique(recordings[rows]):
-        mine = rows[recordings[rows] == name]
-        mine = mine[np.argsort(centre_s[mine], kind="stable")]
-        steps = np.diff(centre_s[mine])
+        recording_rows = rows[recordings[rows] == name]
+        recording_rows = recording_rows[np.argsort(centre_s[recording_rows], kind="stable")]
+        steps = np.diff(centre_s[recording_rows])
         limit = gap_factor * float(np.median(steps)) if len(steps) else 0.0
         seg = np.concatenate([[0], np.cumsum(steps > limit)])
-        labels[mine] = [f"{name}#{k}" for k in seg]
+        labels[recording_rows] = [f"{name}#{k}" for k in seg]
     return labels
 
 
@@ -60,13 +69,9 @@ def evaluate_seqslam(shards: ShardSet, split: str, config: SeqSLAMConfig, *, sou
     if source not in ("frames", "events"):
         raise ConfigError(f"unknown input {source!r}; choose frames or events")
     if source == "frames" and not shards.has_frames:
-        raise ShardError("the shards have no intensity frames (split with --frames); use --input events",
-                         path=shards.directory)
+        raise MissingFramesError("the shards have no intensity frames", path=shards.directory)
+    db_rows, q_rows = database_and_queries(shards, split)
     bins = shards.bins
-    db_rows, q_rows = split_rows(bins, split, 0), split_rows(bins, split, 1)
-    if len(db_rows) == 0 or len(q_rows) == 0:
-        raise ShardError(f"the {split} split has {len(db_rows)} database and {len(q_rows)} query bins; "
-                         "evaluation needs both", path=shards.directory)
     db_images = bin_images(shards, db_rows, source, progress, "database")
     q_images = bin_images(shards, q_rows, source, progress, "queries")
     centre = ((bins["t_start"].to_numpy(np.int64) + bins["t_end"].to_numpy(np.int64)) // 2) / 1e6
@@ -83,3 +88,16 @@ def write_settings(out_dir: Path, config: SeqSLAMConfig, *, shards: Path, split:
     return write_text_atomic(out_dir / "seqslam.json", json.dumps(
         {"method": "seqslam", "shards": str(shards), "split": split, "input": source, "config": config.to_dict()},
         indent=2))
+
+
+def run_seqslam(shard_dir: Path, out_dir: Path, split: str, config: SeqSLAMConfig, *, source: str,
+                phi_m: float | None, no_positive: str, progress: bool = False) -> RecallTable:
+    """:func:`evaluate_seqslam` on a shard directory (φ: the one given, else the manifest's), with the recalls
+    and seqslam.json written to ``out_dir``."""
+    shards = open_shards(shard_dir)
+    result = evaluate_seqslam(shards, split, config, source=source,
+                              phi_m=resolve_phi(phi_m, None, shards.thresholds), ns=(1, 5, 10, 20),
+                              no_positive=no_positive, progress=progress)
+    write_recalls(result, out_dir)
+    write_settings(out_dir, config, shards=shard_dir, split=split, source=source)
+    return result
