@@ -1,4 +1,4 @@
-"""The batch contract between the data pipeline and the network (DESIGN §6)."""
+"""The batch contract between the data pipeline and the network (docs/trainer.md)."""
 
 from __future__ import annotations
 

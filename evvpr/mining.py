@@ -1,4 +1,4 @@
-"""Positive and hard-negative mining over a descriptor cache (training.md §5), as pure functions plus a
+"""Positive and hard-negative mining over a descriptor cache (docs/trainer.md), as pure functions plus a
 small stateful Miner that remembers each query's previous hard negatives.
 
 Indices here are positions in the training database arrays (``db_xy``, ``db_desc``); the trainer maps them
