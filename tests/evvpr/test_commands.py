@@ -1,0 +1,181 @@
+"""The library functions behind the thin commands (init_run, embed_shards, evaluate_run, resolve_phi), the
+precise errors they raise without naming any flag, and the advice each command adds to them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import SimpleNamespace
+
+import h5py
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from click.testing import CliRunner
+
+from evprep.errors import CheckpointError, ConfigError, OutputError
+from evvpr.checkpoint import load_checkpoint
+from evvpr.cli import main
+from evvpr.config import load_config
+from evvpr.errors import DeviceError, MismatchError, MissingFramesError
+
+TINY = Path(__file__).resolve().parents[2] / "pipelines" / "tiny.toml"
+SMALL = ["train.kmeans_samples=400", "model.resize=24x32", "train.val_fraction=0", "train.batch_size=1",
+         "train.queries_per_epoch=8", "mining.cache_refresh=8"]
+
+
+def run(args: list[str]):
+    return CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+
+
+@pytest.fixture(scope="module")
+def init_dir(tiny_shards: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from evvpr.train import init_run
+
+    run_dir = tmp_path_factory.mktemp("init") / "untrained"
+    result = init_run(tiny_shards, run_dir, load_config(TINY, SMALL))
+    assert result.checkpoint == run_dir / "init.pt" and result.clusters == 8 and result.alpha > 0
+    return run_dir
+
+
+# -- resolve_phi ----------------------------------------------------------------------------------
+def test_resolve_phi_prefers_the_explicit_value_then_the_run_then_the_manifest():
+    from evvpr.evaluate import resolve_phi
+
+    manifest = {"phi_m": 20}
+    assert resolve_phi(5.0, 60.0, manifest) == 5.0
+    assert resolve_phi(None, 60.0, manifest) == 60.0
+    assert resolve_phi(None, None, manifest) == 20.0 and isinstance(resolve_phi(None, None, manifest), float)
+    with pytest.raises(ConfigError) as err:
+        resolve_phi(-1.0, 60.0, manifest)
+    assert str(err.value) == "φ must be positive, got -1 m"
+
+
+def test_eval_refuses_a_non_positive_phi_before_any_work(tmp_path: Path):
+    r = run(["eval", tmp_path / "no-run", tmp_path / "no-shards", "--phi", "0", "-q"])
+    assert r.exit_code == 1 and r.output == "Error: --phi must be positive, got 0.0\n"
+
+
+# -- init_run → eval, embed_shards --------------------------------------------------------------------
+@pytest.mark.slow
+def test_init_run_writes_the_weights_a_training_run_starts_from(tiny_shards: Path, init_dir: Path, tmp_path: Path,
+                                                               monkeypatch: pytest.MonkeyPatch):
+    import evvpr.train as train_module
+
+    saved: list[dict[str, torch.Tensor]] = []
+    original = train_module.save_checkpoint
+
+    def spy(path: Path, payload: dict) -> None:
+        saved.append({k: v.clone() for k, v in payload["model"].items()})
+        original(path, payload)
+
+    monkeypatch.setattr(train_module, "save_checkpoint", spy)
+    train_module.fit(tiny_shards, tmp_path / "run", load_config(TINY, [*SMALL, "train.max_steps=1"]), progress=False)
+    init = load_checkpoint(init_dir / "init.pt")
+    assert init["state"] == {"step": 0} and init["sensor_size"] == [64, 48]
+    first = saved[0]  # last.pt after mining the first chunk, before the first step
+    assert init["model"].keys() == first.keys()
+    for key, value in init["model"].items():
+        assert torch.equal(value, first[key]), key
+    assert not all(torch.equal(init["model"][k], saved[-1][k]) for k in first)  # and the step changed them
+
+
+@pytest.mark.slow
+def test_eval_reads_the_checkpoint_of_init(tiny_shards: Path, init_dir: Path, tmp_path: Path):
+    from evvpr.evaluate import evaluate_run
+
+    evaluation = evaluate_run(init_dir / "init.pt", tiny_shards, out_dir=tmp_path / "ev", phi_m=30.0)
+    assert evaluation.checkpoint == init_dir / "init.pt" and evaluation.out_dir == tmp_path / "ev"
+    assert evaluation.recalls.phi_m == 30.0 and int(evaluation.recalls.overall["queries"]) == 46
+    assert {p.name for p in (tmp_path / "ev").iterdir()} == {"recalls.csv", "recalls.json", "recall_at_n.png"}
+    r = run(["eval", init_dir / "init.pt", tiny_shards, "-q"])  # the default folder: beside the checkpoint
+    assert r.exit_code == 0, r.output
+    assert r.output.splitlines()[-1].startswith(f"{init_dir / 'init.pt'} on test: 46 queries, ")
+    assert r.output.endswith(f"(counted as misses); wrote {init_dir / 'eval-test'}\n")
+
+
+@pytest.mark.slow
+def test_embed_shards_writes_one_descriptor_per_bin_with_its_id(tiny_shards: Path, init_dir: Path, tmp_path: Path):
+    from evprep.shards import ShardSet
+    from evvpr.evaluate import embed_shards
+
+    out = tmp_path / "train.h5"
+    embedding = embed_shards(init_dir / "init.pt", tiny_shards, out, "train")
+    bins = ShardSet(tiny_shards, verify=False).bins
+    train = bins[bins["split"] == "train"]
+    assert (embedding.path, embedding.count, embedding.dim) == (out, len(train), 8 * 512)
+    assert embedding.checkpoint == init_dir / "init.pt"
+    with h5py.File(out, "r") as h5:
+        assert h5["descriptors"].shape == (len(train), 8 * 512) and h5["descriptors"].dtype == np.float32
+        assert h5["id"][:].tolist() == train["id"].tolist()
+        assert h5["role"][:].tolist() == train["role"].tolist()
+        assert set(h5["split"].asstr()[:]) == {"train"}
+    assert not out.with_name("train.h5.partial").exists()
+    with pytest.raises(OutputError) as err:
+        embed_shards(init_dir / "init.pt", tiny_shards, out, "train")
+    assert str(err.value) == f"{out}: output exists"  # the library names no flag
+    r = run(["embed", init_dir / "init.pt", tiny_shards, "-o", out, "-q"])
+    assert r.exit_code == 1 and r.output == f"Error: {out}: output exists; pass --overwrite to replace it\n"
+    again = embed_shards(init_dir / "init.pt", tiny_shards, out, "test", overwrite=True)
+    assert again.count == int((bins["split"] == "test").sum())
+
+
+# -- precise errors, advice added by the command --------------------------------------------------------
+def test_a_new_run_refuses_a_folder_with_a_checkpoint(tmp_path: Path):
+    from evvpr.train import fit
+
+    (tmp_path / "last.pt").write_bytes(b"")
+    with pytest.raises(OutputError) as err:
+        fit(tmp_path / "shards", tmp_path, load_config(TINY), progress=False)
+    assert str(err.value) == f"{tmp_path}: the run directory already has a checkpoint"
+    r = run(["train", tmp_path / "shards", "--out", tmp_path, "--config", TINY, "-q"])
+    assert r.exit_code == 1
+    assert r.output == (f"Error: {tmp_path}: the run directory already has a checkpoint; pass --resume to continue "
+                        "it or choose another --out\n")
+    with pytest.raises(CheckpointError) as err:
+        fit(tmp_path / "shards", tmp_path / "new", None, resume=True, progress=False)
+    assert str(err.value) == f"{tmp_path / 'new'}: nothing to resume: the run directory has no last.pt"
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_a_missing_gpu_is_a_device_error_that_the_command_words_as_its_flag(tmp_path: Path):
+    from evvpr.train import fit
+
+    with pytest.raises(DeviceError) as err:
+        fit(tmp_path / "shards", tmp_path / "run", load_config(TINY), device_name="cuda", progress=False)
+    assert str(err.value) == "device cuda: torch sees no CUDA device"
+    for command in (["train", tmp_path, "--out", tmp_path / "run", "--config", TINY],
+                    ["init", tmp_path, "--out", tmp_path / "run"], ["eval", tmp_path, tmp_path],
+                    ["embed", tmp_path, tmp_path, "-o", tmp_path / "d.h5"]):
+        r = run([*command, "--device", "cuda", "-q"])
+        assert r.exit_code == 1 and r.output == "Error: --device cuda, but torch sees no CUDA device\n", command
+
+
+def test_missing_frames_are_a_precise_shard_error():
+    from evvpr.baselines.seqslam import SeqSLAMConfig
+    from evvpr.baselines.seqslam_eval import evaluate_seqslam
+
+    shards = SimpleNamespace(has_frames=False, directory=Path("shards"))
+    with pytest.raises(MissingFramesError) as err:
+        evaluate_seqslam(shards, "test", SeqSLAMConfig(), source="frames", phi_m=20.0, ns=(1,), no_positive="keep")
+    assert str(err.value) == "shards: the shards have no intensity frames"
+
+
+def test_a_mismatch_is_refused_without_naming_the_flag_that_allows_it():
+    from evvpr.compare import MethodResult, compare
+
+    table = pd.DataFrame([{"recording": "all", "queries": 10, "without_positive": 0, "R@1": 50.0}])
+    a = MethodResult("a", table, 20.0, "keep", Path("a"))
+    b = MethodResult("b", table, 60.0, "keep", Path("b"))
+    c = MethodResult("c", table.assign(queries=12), 20.0, "keep", Path("c"))
+    with pytest.raises(MismatchError) as err:
+        compare([a, b])
+    assert str(err.value) == "the inputs were evaluated with different φ (a 20 m, b 60 m)"
+    with pytest.raises(MismatchError) as err:
+        compare([a, c])
+    assert str(err.value) == "c and a were evaluated on different queries (per-recording counts differ)"
+    assert len(compare([a, b], allow_mismatch=True)) == 2
+    with pytest.raises(ConfigError, match=r"^nothing to compare: no results given$"):
+        compare([])
+    r = run(["compare", "-o", "table"])
+    assert r.exit_code == 1 and r.output == "Error: nothing to compare: give at least one run or --seqslam folder\n"
