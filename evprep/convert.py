@@ -34,6 +34,16 @@ class ConvertSummary:
     crs: str
     counts: dict[str, int] = field(default_factory=dict)
     seconds: float = 0.0
+    event_span: tuple[int, int] | None = None  # absolute µs of the first and last event
+    pose_span: tuple[int, int] | None = None  # absolute µs of the first and last position
+
+    @property
+    def overlap_s(self) -> float:
+        """Seconds of the events' time range that the positions cover."""
+        if self.event_span is None or self.pose_span is None:
+            return 0.0
+        lo, hi = max(self.event_span[0], self.pose_span[0]), min(self.event_span[1], self.pose_span[1])
+        return max(0, hi - lo) / 1e6
 
     def lines(self) -> list[str]:
         rate = self.events / self.seconds / 1e6 if self.seconds > 0 else float("nan")
@@ -43,6 +53,10 @@ class ConvertSummary:
             f" ({self.crs}, {self.distance_m:,.0f} m)",
             f"  converted in {self.seconds:.1f} s ({rate:.1f} M events/s)",
         ]
+        if self.event_span is not None and self.pose_span is not None:
+            share = 100.0 * self.overlap_s / self.duration_s if self.duration_s > 0 else 100.0
+            out.append(f"  positions {_fmt_range(*self.pose_span)} cover {self.overlap_s:,.3f} s of the events' "
+                       f"{self.duration_s:,.3f} s ({share:.1f} %)")
         if skipped := format_counts(self.counts):
             out.append("  skipped or repaired: " + skipped)
         return out
@@ -120,7 +134,8 @@ def convert(
     return ConvertSummary(
         output=output, events=n_events, frames=n_frames, poses=len(track),
         duration_s=(span[1] - span[0]) / 1e6, distance_m=path_length(track), crs=track.crs,
-        counts=counts, seconds=time.perf_counter() - started,
+        counts=counts, seconds=time.perf_counter() - started, event_span=span,
+        pose_span=(int(track.t[0]), int(track.t[-1])),
     )
 
 

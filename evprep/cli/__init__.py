@@ -6,7 +6,7 @@ import click
 
 from evprep import __version__
 from evprep.cli.common import ErrorReportingGroup
-from evprep.cli.convert import convert_brisbane, convert_ddd17, convert_h5, convert_mvsec
+from evprep.cli.convert import convert_brisbane, convert_ddd17, convert_events, convert_h5, convert_mvsec
 from evprep.cli.emulate import convert_robotcar, emulate_cmd
 from evprep.cli.export import export_cmd
 from evprep.cli.info import info_cmd
@@ -28,7 +28,7 @@ def convert() -> None:
 # -- commands that live in their own modules (one module per area) --------------------------------
 for _command in (info_cmd, split_cmd, stats_cmd, verify_cmd, plot_cmd, emulate_cmd, export_cmd, synth_cmd):
     main.add_command(_command)
-for _command in (convert_mvsec, convert_ddd17, convert_brisbane, convert_h5, convert_robotcar):
+for _command in (convert_mvsec, convert_ddd17, convert_brisbane, convert_h5, convert_events, convert_robotcar):
     convert.add_command(_command)
 
 

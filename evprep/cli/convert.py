@@ -1,8 +1,13 @@
-"""``evprep convert mvsec | ddd17 | brisbane | h5``: one command per raw source (registered in :mod:`evprep.cli`)."""
+"""``evprep convert mvsec | ddd17 | brisbane | h5 | events``: one command per raw source.
+
+Registered in :mod:`evprep.cli`.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any, TypeVar
 
 import click
 
@@ -15,6 +20,8 @@ from evprep.cli.common import (
     quiet_option,
 )
 from evprep.errors import ConfigError
+
+F = TypeVar("F", bound=Callable[..., Any])
 
 
 def _echo_summary(summary: object) -> None:
@@ -166,4 +173,51 @@ def convert_h5(file: Path, output: Path, poses: Path | None, sensor_size: str | 
     click.echo(f"  layout {source.layout}, sensor {source.sensor_size[0]}x{source.sensor_size[1]}")
 
 
-__all__ = ["convert_brisbane", "convert_ddd17", "convert_h5"]
+def gps_options(f: F) -> F:
+    """``--gps FILE``, ``--gps-topic`` and ``--gps-offset`` (shared by ``convert events`` and ``convert h5``)."""
+    f = click.option("--gps-offset", type=float, default=None,
+                     help="Seconds added to the GPS times to put them on the event clock (needed unless both "
+                          "clocks are absolute).")(f)
+    f = click.option("--gps-topic", help="NavSatFix topic of a --gps bag (default: its only NavSatFix topic).")(f)
+    return click.option("--gps", type=click.Path(path_type=Path),
+                        help="GPS file: NMEA, GPX, ROS1 bag with sensor_msgs/NavSatFix, or CSV time,lat,lon[,alt] "
+                             "(detected from the bytes).")(f)
+
+
+@click.command("events")
+@click.argument("file", type=click.Path(path_type=Path))
+@output_option("Recording file to write (.h5).")
+@gps_options
+@click.option("--time-offset", type=float, default=None,
+              help="Seconds added to the event times (e.g. the Unix time of a RAW file's start).")
+@click.option("--width", type=int, default=None, help="Sensor width in pixels, when the header has none.")
+@click.option("--height", type=int, default=None, help="Sensor height in pixels, when the header has none.")
+@compression_option
+@overwrite_option
+@quiet_option
+def convert_events(file: Path, output: Path, gps: Path | None, gps_topic: str | None, gps_offset: float | None,
+                   time_offset: float | None, width: int | None, height: int | None, compression: str,
+                   overwrite: bool, quiet: bool) -> None:
+    """Convert an event-camera file (AEDAT4, Prophesee RAW EVT2/EVT3 or DAT, Event Stream .es, CSV) with a GPS log."""
+    from evprep.convert import convert as run_convert
+    from evprep.sources.camera_files import KIND_NAMES, open_camera_file, sensor_size_option
+
+    size = sensor_size_option(width, height)
+    existing_file(file, "event file")
+    if gps is not None:
+        existing_file(gps, "GPS file")
+    source = open_camera_file(file, gps=gps, gps_topic=gps_topic, gps_offset_s=gps_offset,
+                              time_offset_s=time_offset, sensor_size=size)
+    files = [file] + ([gps] if gps else [])
+    summary = run_convert(source, output, frames=False, codec=compression, overwrite=overwrite,
+                          progress=not quiet, source_files=files)
+    _echo_summary(summary)
+    w, h = source.sensor_size
+    click.echo(f"  {KIND_NAMES[source.kind]}, sensor {w}x{h} (from the {source.sensor_size_source}), "
+               f"{'absolute' if source.absolute_time else 'relative'} times"
+               + (f" shifted by {time_offset:+g} s" if time_offset is not None else ""))
+    info = source.gps_info
+    click.echo(f"  GPS {info['kind'].upper()}{' ' + info['topic'] if info['topic'] else ''}: {info['alignment']}")
+
+
+__all__ = ["convert_brisbane", "convert_ddd17", "convert_events", "convert_h5", "gps_options"]

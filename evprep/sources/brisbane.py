@@ -93,7 +93,7 @@ def read_nmea(path: Path) -> NmeaFixes:
     if not path.exists():
         raise SourceError("no such file", path=path)
     counts = {"nmea_bad_checksum": 0, "nmea_unparsable": 0, "nmea_no_fix": 0, "nmea_zero_fix": 0,
-              "nmea_sentences_ignored": 0}
+              "nmea_sentences_ignored": 0, "nmea_proprietary": 0}
     # (line, date or None, time of day, lat, lon, alt, has_fix); dates come from RMC sentences only.
     records: list[tuple[int, dt.date | None, dt.time, float, float, float, bool]] = []
     with path.open("r", encoding="ascii", errors="replace") as fh:
@@ -103,6 +103,9 @@ def read_nmea(path: Path) -> NmeaFixes:
                 continue
             if not line.startswith("$"):
                 counts["nmea_unparsable"] += 1
+                continue
+            if _is_proprietary(line):
+                counts["nmea_proprietary"] += 1
                 continue
             try:
                 msg = pynmea2.parse(line)
@@ -144,7 +147,7 @@ def read_nmea(path: Path) -> NmeaFixes:
     ok = has_fix & ~zero
     if ok.sum() < 2:
         damaged = ", ".join(f"{k.removeprefix('nmea_').replace('_', ' ')} {v}" for k, v in counts.items()
-                            if v and k != "nmea_sentences_ignored")
+                            if v and k not in ("nmea_sentences_ignored", "nmea_proprietary"))
         raise SourceError(
             f"only {int(ok.sum())} valid RMC/GGA fixes in {len(records)} timestamped sentences"
             + (f" (skipped: {damaged})" if damaged else ""),
@@ -152,6 +155,13 @@ def read_nmea(path: Path) -> NmeaFixes:
         )
     t_all = _sentence_times(records, path)
     return NmeaFixes(t_all[ok], lat[ok], lon[ok], alt[ok], first_time_us=int(t_all[0]), counts=counts)
+
+
+def _is_proprietary(line: str) -> bool:
+    """A vendor sentence: ``$P…`` (NMEA 0183's proprietary prefix) or an address that is not a 2-letter
+    talker + 3-letter type, such as a dashcam's ``$GSENSORD,x,y,z`` accelerometer line."""
+    address = line[1:].split(",", 1)[0]
+    return address.startswith("P") or len(address) != 5 or not address.isalpha()
 
 
 def _sentence_times(records: list[tuple[int, dt.date | None, dt.time, float, float, float, bool]],

@@ -21,7 +21,7 @@ import numpy as np
 
 from evprep.errors import FormatError, SourceError
 from evprep.events import EventChunk
-from evprep.geo import PoseTrack, sort_unique_times, track_from_local, track_from_wgs84
+from evprep.geo import PoseTrack, sort_unique_times, track_from_local
 from evprep.sources.base import Frame, open_h5, sniff_format
 from evprep.sources.rosbag import (
     EventArrayStream,
@@ -29,6 +29,7 @@ from evprep.sources.rosbag import (
     check_topic_type,
     deserialize,
     image_frames,
+    navsatfix_track,
     open_bag,
     stamp_us,
     topic_connections,
@@ -82,10 +83,6 @@ def open_mvsec(
     return MvsecHdf5Source(data, gt, camera)
 
 
-def _valid_fix_mask(status: np.ndarray, lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
-    return (status >= 0) & np.isfinite(lat) & np.isfinite(lon)
-
-
 class MvsecBagSource:
     """An MVSEC ``<seq>_data.bag`` with its ``<seq>_gt.bag``."""
 
@@ -135,28 +132,7 @@ class MvsecBagSource:
         )
 
     def _gps_track(self, path: Path, bag: Any, conns: list[Any]) -> PoseTrack:
-        t, lat, lon, alt, status = [], [], [], [], []
-        for _conn, t_ns, raw in bag.messages(connections=conns):
-            msg = deserialize(raw, NAVSATFIX)
-            t.append(stamp_us(msg.header, t_ns))
-            lat.append(msg.latitude)
-            lon.append(msg.longitude)
-            alt.append(msg.altitude)
-            status.append(msg.status.status)
-        lat_a, lon_a = np.array(lat, float), np.array(lon, float)
-        valid = _valid_fix_mask(np.array(status), lat_a, lon_a)
-        self._counts["gps_fixes_invalid"] = int((~valid).sum())
-        if valid.sum() < 2:
-            raise SourceError(
-                f"{self.topics.gps}: only {int(valid.sum())} of {len(valid)} fixes are valid (status >= 0, finite)",
-                path=path,
-            )
-        track = track_from_wgs84(
-            np.array(t, np.int64)[valid], lat_a[valid], lon_a[valid], np.array(alt, float)[valid]
-        )
-        track, dup = sort_unique_times(track)
-        self._counts["gps_fixes_duplicate_time"] = dup
-        return track
+        return navsatfix_track(bag, path, conns, self.topics.gps, self._counts)
 
     def _pose_track(self, bag: Any, conns: list[Any]) -> PoseTrack:
         t, x, y, z = [], [], [], []

@@ -17,6 +17,7 @@ import numpy as np
 
 from evprep.errors import FormatError, SourceError
 from evprep.events import EventChunk, MonotonicGuard
+from evprep.geo import PoseTrack, sort_unique_times, track_from_wgs84
 from evprep.sources.rosmsgs import EVENT_ARRAY, EVENT_ARRAY_MD5, ros1_name, typestore
 
 #: One packed dvs_msgs/Event: u16 x, u16 y, u32 ts.secs, u32 ts.nsecs, u8 polarity.
@@ -217,6 +218,35 @@ def stamp_us(header: Any, record_ns: int) -> int:
     if stamp.sec == 0 and stamp.nanosec == 0:
         return record_ns // 1000
     return int(stamp.sec) * 1_000_000 + int(stamp.nanosec) // 1000
+
+
+def navsatfix_track(reader: Any, path: Path, conns: list[Any], topic: str, counts: dict[str, int]) -> PoseTrack:
+    """The valid fixes of a ``sensor_msgs/NavSatFix`` topic as a UTM :class:`~evprep.geo.PoseTrack`.
+
+    A fix is valid when its status is >= 0 (STATUS_NO_FIX is -1) and lat/lon are finite; invalid fixes
+    (``gps_fixes_invalid``) and repeated stamps (``gps_fixes_duplicate_time``) are counted in ``counts``.
+    Times are the header stamps (the record time where a stamp is unset).
+    """
+    from evprep.sources.rosmsgs import NAVSATFIX
+
+    t, lat, lon, alt, status = [], [], [], [], []
+    for _conn, t_ns, raw in reader.messages(connections=conns):
+        msg = deserialize(raw, NAVSATFIX)
+        t.append(stamp_us(msg.header, t_ns))
+        lat.append(msg.latitude)
+        lon.append(msg.longitude)
+        alt.append(msg.altitude)
+        status.append(msg.status.status)
+    lat_a, lon_a = np.array(lat, float), np.array(lon, float)
+    valid = (np.array(status) >= 0) & np.isfinite(lat_a) & np.isfinite(lon_a)
+    counts["gps_fixes_invalid"] = int((~valid).sum())
+    if valid.sum() < 2:
+        raise SourceError(f"{topic}: only {int(valid.sum())} of {len(valid)} fixes are valid (status >= 0, finite)",
+                          path=path)
+    track = track_from_wgs84(np.array(t, np.int64)[valid], lat_a[valid], lon_a[valid], np.array(alt, float)[valid])
+    track, dup = sort_unique_times(track)
+    counts["gps_fixes_duplicate_time"] = dup
+    return track
 
 
 def image_to_grey(msg: Any) -> np.ndarray | None:

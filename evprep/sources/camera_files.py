@@ -1,0 +1,459 @@
+"""Event-camera files: AEDAT4 (iniVation DV), Prophesee RAW EVT 2.0/2.1/3.0 and DAT, Event Stream, CSV text.
+
+The binary formats are decoded by faery (aestream/faery, a Rust decoder with Python bindings; chosen by
+measurement, docs/sources.md); CSV text by pandas' C parser. The kind of file is recognised from its first
+bytes, never from its name:
+
+* ``#!AER-DAT4.0`` — AEDAT 4.0; timestamps are absolute Unix µs; sensor size from the event track;
+* ``%`` header lines — Prophesee: ``% evt 2.0|2.1|3.0`` or ``% format EVT…`` → RAW, ``% Version`` /
+  ``% Data file`` without an EVT line → DAT; sensor size from ``% format …;width=;height=``,
+  ``% geometry WxH`` or DAT's ``% Width``/``% Height``; timestamps relative to the camera's start;
+* ``Event Stream`` — Event Stream (.es) DVS or ATIS; sensor size from its header; relative timestamps;
+  stored with the origin at the bottom left, turned to evprep's top-left origin;
+* text — CSV or whitespace separated ``t x y p`` (header line optional, ``#`` comments skipped);
+  integer times are µs, decimal times seconds (v2e's text output); no sensor size.
+
+Decoding streams packet by packet, so memory stays bounded whatever the file's length. Damage at the end
+of a file (a recording cut short) keeps every complete packet before the cut and counts what was lost.
+"""
+
+from __future__ import annotations
+
+import re
+import struct
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from evprep.errors import ConfigError, FormatError, SourceError
+from evprep.events import EventChunk
+from evprep.geo import PoseTrack
+from evprep.sources.base import Frame
+
+AEDAT4_MAGIC = b"#!AER-DAT4.0"
+ES_MAGIC = b"Event Stream"
+EVT_VERSIONS = {"2.0": "evt2", "2.1": "evt2.1", "3.0": "evt3"}
+EVT_WORD_BYTES = {"evt2": 4, "evt2.1": 8, "evt3": 2}
+HEADER_SCAN_BYTES = 1 << 16
+KIND_NAMES = {
+    "aedat4": "AEDAT 4.0", "evt2": "Prophesee RAW EVT 2.0", "evt2.1": "Prophesee RAW EVT 2.1",
+    "evt3": "Prophesee RAW EVT 3.0", "dat": "Prophesee DAT", "es": "Event Stream", "csv": "CSV text",
+}
+ABSOLUTE_TIME_KINDS = frozenset({"aedat4"})
+
+
+@dataclass(frozen=True)
+class CameraFileHeader:
+    """What the first bytes say: the kind, the sensor size if the header has one, and details."""
+
+    kind: str
+    sensor_size: tuple[int, int] | None
+    header_bytes: int = 0
+    details: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def absolute_time(self) -> bool:
+        return self.kind in ABSOLUTE_TIME_KINDS
+
+
+# -- detection ------------------------------------------------------------------------------------------
+def detect_camera_file(path: Path) -> CameraFileHeader:
+    """Recognise an event file from its bytes; a clear :class:`FormatError` for anything else."""
+    if not path.exists():
+        raise SourceError("no such file", path=path)
+    if path.is_dir():
+        raise SourceError("is a folder, expected an event file (.aedat4, .raw, .dat, .es, .csv)", path=path)
+    with path.open("rb") as fh:
+        head = fh.read(HEADER_SCAN_BYTES)
+    if not head:
+        raise FormatError("the file is empty", path=path)
+    if head.startswith(AEDAT4_MAGIC):
+        return _aedat4_header(path)
+    if head.startswith(ES_MAGIC):
+        return _es_header(path)
+    if head.startswith(b"%"):
+        return _prophesee_header(path, head)
+    if _looks_like_text(head):
+        return CameraFileHeader("csv", None)
+    raise FormatError(
+        f"not a known event file (starts with {head[:12]!r}); expected AEDAT 4.0 ('#!AER-DAT4.0'), Prophesee "
+        "RAW/DAT ('% evt 3.0' header), Event Stream ('Event Stream') or CSV text 't x y p'",
+        path=path,
+    )
+
+
+def _aedat4_header(path: Path) -> CameraFileHeader:
+    from faery import aedat
+
+    try:
+        with aedat.Decoder(path) as decoder:
+            tracks = decoder.tracks()
+    except Exception as err:  # faery raises RuntimeError with the Rust reason
+        raise FormatError(f"unreadable AEDAT 4.0 header ({err})", path=path) from err
+    events = [t for t in tracks if t.data_type == "events"]
+    if not events:
+        found = ", ".join(f"{t.id} ({t.data_type})" for t in tracks) or "none"
+        raise FormatError(f"the AEDAT 4.0 file has no event stream; its streams: {found}", path=path)
+    return CameraFileHeader("aedat4", events[0].dimensions, details={"track_id": events[0].id})
+
+
+def _es_header(path: Path) -> CameraFileHeader:
+    from faery import es
+
+    try:
+        with es.Decoder(path, 0) as decoder:
+            version, event_type, size = decoder.version, decoder.event_type, decoder.dimensions
+    except Exception as err:
+        raise FormatError(f"unreadable Event Stream header ({err})", path=path) from err
+    if event_type not in ("dvs", "atis"):
+        raise FormatError(f"Event Stream of type {event_type!r} holds no polarity events; supported types: dvs, "
+                          "atis", path=path)
+    return CameraFileHeader("es", size, details={"es_version": version, "es_type": event_type})
+
+
+def _prophesee_header(path: Path, head: bytes) -> CameraFileHeader:
+    """Parse the ``%`` lines of a RAW or DAT file (what they name: format, size, camera)."""
+    pos, lines = 0, []
+    while head.startswith(b"%", pos):
+        end = head.find(b"\n", pos)
+        if end < 0:
+            raise FormatError("the Prophesee header does not end (no binary data after the '%' lines)", path=path)
+        lines.append(head[pos + 1 : end].decode("ascii", "replace").strip())
+        pos = end + 1
+        if lines[-1] == "end":
+            break
+    keys: dict[str, str] = {}
+    for line in lines:
+        key, _, value = line.partition(" ")
+        keys.setdefault(key.lower(), value.strip())
+    kind = _prophesee_kind(path, keys)
+    size = _prophesee_size(keys)
+    details = {k: keys[k] for k in ("evt", "format", "geometry", "plugin_name", "system_id", "serial_number")
+               if k in keys}
+    return CameraFileHeader(kind, size, header_bytes=pos, details=details)
+
+
+def _prophesee_kind(path: Path, keys: dict[str, str]) -> str:
+    supported = "supported: evt 2.0, evt 2.1, evt 3.0 (RAW) and DAT"
+    if "evt" in keys:
+        if keys["evt"] not in EVT_VERSIONS:
+            raise FormatError(f"unknown RAW event format '% evt {keys['evt']}' in the header; {supported}", path=path)
+        return EVT_VERSIONS[keys["evt"]]
+    if "format" in keys:
+        name = keys["format"].split(";", 1)[0].strip().upper()
+        by_name = {"EVT2": "evt2", "EVT21": "evt2.1", "EVT2.1": "evt2.1", "EVT3": "evt3"}
+        if name not in by_name:
+            raise FormatError(f"unknown RAW event format '% format {keys['format']}' in the header; {supported}",
+                              path=path)
+        return by_name[name]
+    if "version" in keys or "data" in keys:
+        return "dat"
+    raise FormatError(f"the Prophesee header names no event format (no '% evt' or '% format' line); {supported}",
+                      path=path)
+
+
+def _prophesee_size(keys: dict[str, str]) -> tuple[int, int] | None:
+    if "format" in keys:
+        fields = dict(part.split("=", 1) for part in keys["format"].split(";")[1:] if "=" in part)
+        if "width" in fields and "height" in fields:
+            return int(fields["width"]), int(fields["height"])
+    if "geometry" in keys and (m := re.fullmatch(r"(\d+)\s*x\s*(\d+)", keys["geometry"])):
+        return int(m.group(1)), int(m.group(2))
+    if "width" in keys and "height" in keys:
+        return int(keys["width"]), int(keys["height"])
+    return None
+
+
+def _looks_like_text(head: bytes) -> bool:
+    try:
+        text = head[:4096].decode("utf-8")
+    except UnicodeDecodeError:
+        text = head[:4095].decode("utf-8", "ignore")  # a multi-byte character cut at the end
+    return all(ch.isprintable() or ch in "\r\n\t" for ch in text)
+
+
+# -- the source -----------------------------------------------------------------------------------------
+class CameraFileSource:
+    """An event-camera file (any kind above) with positions from a separate GPS file.
+
+    ``poses`` is a callable returning the GPS track already on the events' clock (see
+    :func:`evprep.gps_files.aligned_gps_track`); sources stay free of GPS file handling.
+    """
+
+    name = "camera-file"
+
+    def __init__(
+        self,
+        path: Path,
+        *,
+        sensor_size: tuple[int, int] | None = None,
+        time_offset_us: int = 0,
+        poses: Any = None,
+    ) -> None:
+        self.path = Path(path)
+        self.header = detect_camera_file(self.path)
+        self.kind = self.header.kind
+        if sensor_size is None and self.header.sensor_size is None:
+            hint = ""
+            if plugin := self.header.details.get("plugin_name"):
+                hint = f" (camera plugin {plugin})"
+            raise SourceError(
+                f"the {KIND_NAMES[self.kind]} file does not give the sensor size{hint}; pass --width and --height",
+                path=self.path,
+            )
+        self.sensor_size = sensor_size or self.header.sensor_size  # type: ignore[assignment]
+        self.sensor_size_source = "options" if sensor_size else "header"
+        self.time_offset_us = int(time_offset_us)
+        self._poses = poses
+        self._counts: dict[str, int] = {"events_out_of_bounds": 0}
+        self.events_read = 0
+        self.gps_info: dict[str, Any] = {}
+
+    @property
+    def absolute_time(self) -> bool:
+        return self.header.absolute_time
+
+    # -- events -------------------------------------------------------------------------------------
+    def events(self, chunk: int = 1_000_000) -> Iterator[EventChunk]:
+        """Chunks of about ``chunk`` events, the decoder's packets gathered (one numpy pass per chunk)."""
+        pending: list[np.ndarray] = []
+        pending_n = 0
+        for packet in self._packets():
+            if len(packet):
+                pending.append(packet)
+                pending_n += len(packet)
+            if pending_n >= chunk:
+                yield self._to_chunk(pending)
+                pending, pending_n = [], 0
+        if pending:
+            yield self._to_chunk(pending)
+
+    def _to_chunk(self, packets: list[np.ndarray]) -> EventChunk:
+        def col(name: str) -> np.ndarray:
+            return np.concatenate([p[name] for p in packets]) if len(packets) > 1 else packets[0][name]
+
+        t = col("t").astype(np.int64)
+        if self.time_offset_us:
+            t += self.time_offset_us
+        x, y, on = col("x"), col("y"), col("on")
+        if self.kind == "es":
+            y = (self.sensor_size[1] - 1) - y.astype(np.int64)  # Event Stream rows count from the bottom
+        self.events_read += len(t)
+        width, height = self.sensor_size
+        inside = (x < width) & (y < height) & (y >= 0)
+        if not inside.all():
+            self._counts["events_out_of_bounds"] += int((~inside).sum())
+            x, y, t, on = x[inside], y[inside], t[inside], on[inside]
+        return EventChunk.from_arrays(x, y, t, on.view(np.uint8) if on.dtype == np.bool_ else on)
+
+    def _packets(self) -> Iterator[np.ndarray]:
+        if self.kind == "aedat4":
+            return self._aedat4_packets()
+        if self.kind == "es":
+            return self._es_packets()
+        if self.kind == "dat":
+            return self._dat_packets()
+        if self.kind == "csv":
+            from evprep.sources.event_csv import csv_packets
+
+            return csv_packets(self.path, self._counts)
+        return self._evt_packets()
+
+    def _aedat4_packets(self) -> Iterator[np.ndarray]:
+        from faery import aedat
+
+        track_id = self.header.details["track_id"]
+        with aedat.Decoder(self.path) as decoder:
+            iterator = iter(decoder)
+            while True:
+                try:
+                    track, packet = next(iterator)
+                except StopIteration:
+                    return
+                except Exception as err:  # a packet cut short or damaged: keep what came before it
+                    self._aedat4_damage(err)
+                    return
+                if track.id == track_id and track.data_type == "events":
+                    yield packet  # type: ignore[misc]
+
+    def _aedat4_damage(self, err: Exception) -> None:
+        cut = aedat4_cut_offset(self.path)
+        if cut is None:
+            raise FormatError(f"damaged AEDAT 4.0 packet ({err})", path=self.path) from err
+        size = self.path.stat().st_size
+        self._counts["aedat_packets_truncated"] = 1
+        self._counts["aedat_bytes_lost"] = size - cut
+
+    def _evt_packets(self) -> Iterator[np.ndarray]:
+        from faery import evt
+
+        body = self.path.stat().st_size - self.header.header_bytes
+        # A recording cut short ends in part of a word: faery drops it; count the bytes lost.
+        partial = body % EVT_WORD_BYTES[self.kind]
+        if partial:
+            self._counts["raw_bytes_truncated"] = partial
+        try:
+            with evt.Decoder(self.path, self.sensor_size, self.kind) as decoder:  # type: ignore[arg-type]
+                for packet in decoder:
+                    if "events" in packet:
+                        yield packet["events"]
+        except Exception as err:
+            raise FormatError(f"damaged {KIND_NAMES[self.kind]} data ({err})", path=self.path) from err
+
+    def _dat_packets(self) -> Iterator[np.ndarray]:
+        from faery import dat
+
+        try:
+            with dat.Decoder(self.path, self.sensor_size, "dat2") as decoder:
+                if decoder.event_type != "cd":
+                    raise FormatError(f"DAT file of event type {decoder.event_type!r}; only CD events are read",
+                                      path=self.path)
+                for packet in decoder:
+                    out = np.empty(len(packet), dtype=[("t", "<u8"), ("x", "<u2"), ("y", "<u2"), ("on", "?")])
+                    out["t"], out["x"], out["y"] = packet["t"], packet["x"], packet["y"]
+                    out["on"] = packet["payload"] > 0
+                    yield out
+        except FormatError:
+            raise
+        except Exception as err:
+            raise FormatError(f"damaged DAT data ({err})", path=self.path) from err
+
+    def _es_packets(self) -> Iterator[np.ndarray]:
+        from faery import es
+
+        atis = self.header.details["es_type"] == "atis"
+        try:
+            with es.Decoder(self.path, 0) as decoder:
+                for packet in decoder:
+                    if atis:  # ATIS streams interleave exposure measurements with the change events
+                        keep = ~packet["exposure"]
+                        out = np.empty(int(keep.sum()), dtype=[("t", "<u8"), ("x", "<u2"), ("y", "<u2"),
+                                                               ("on", "?")])
+                        out["t"], out["x"], out["y"] = packet["t"][keep], packet["x"][keep], packet["y"][keep]
+                        out["on"] = packet["polarity"][keep]
+                        yield out
+                    else:
+                        yield packet
+        except Exception as err:
+            raise FormatError(f"damaged Event Stream data ({err})", path=self.path) from err
+
+    def time_range_hint(self) -> tuple[int, int] | None:
+        """First and last event time from the AEDAT 4.0 file index (no decode); None for other kinds."""
+        if self.kind != "aedat4":
+            return None
+        from faery import aedat
+
+        try:
+            with aedat.Decoder(self.path) as decoder:
+                defs = [d for d in decoder.file_data_definitions() if d.track_id == self.header.details["track_id"]]
+        except Exception:  # no index (a file cut short): the exact check after decoding still runs
+            return None
+        if not defs:
+            return None
+        return (min(d.start_t for d in defs) + self.time_offset_us, max(d.end_t for d in defs) + self.time_offset_us)
+
+    # -- poses, frames, provenance --------------------------------------------------------------------
+    def poses(self) -> PoseTrack:
+        if self._poses is None:
+            raise SourceError("a recording needs positions: give --gps FILE (NMEA, GPX, NavSatFix bag or CSV)",
+                              path=self.path)
+        return self._poses()  # type: ignore[no-any-return]
+
+    def frames(self) -> Iterator[Frame]:
+        return iter(())
+
+    def counts(self) -> dict[str, int]:
+        return dict(self._counts)
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "format": self.kind,
+            "format_name": KIND_NAMES[self.kind],
+            "file": self.path.name,
+            "sensor_size": list(self.sensor_size),
+            "sensor_size_source": self.sensor_size_source,
+            "absolute_time": self.absolute_time,
+            "time_offset_us": self.time_offset_us,
+            "events_read": self.events_read,
+            "header": self.header.details,
+            "gps": self.gps_info,
+        }
+
+    def close(self) -> None:
+        """Nothing stays open between passes (each pass opens its own decoder)."""
+
+
+def aedat4_cut_offset(path: Path) -> int | None:
+    """Byte offset of the first AEDAT 4.0 packet that runs past the end of the file, or None.
+
+    Layout: the 14-byte magic line, an int32 header length and the header, then packets of
+    ``int32 stream id, int32 size, size bytes``. Only called when decoding failed, i.e. when the file
+    table that a complete file ends with is missing.
+    """
+    size = path.stat().st_size
+    with path.open("rb") as fh:
+        fh.seek(14)
+        raw = fh.read(4)
+        if len(raw) < 4:
+            return None
+        off = 18 + struct.unpack("<i", raw)[0]
+        while off + 8 <= size:
+            fh.seek(off)
+            _stream, length = struct.unpack("<ii", fh.read(8))
+            if length < 0:
+                return None
+            if off + 8 + length > size:
+                return off
+            off += 8 + length
+    return off if off < size else None
+
+
+def sensor_size_option(width: int | None, height: int | None) -> tuple[int, int] | None:
+    """``--width``/``--height`` as a size: both or neither, positive and within uint16 coordinates."""
+    if width is None and height is None:
+        return None
+    if width is None or height is None:
+        raise ConfigError("give both --width and --height, or neither (then the file's header gives the size)")
+    if not (0 < width <= 65536 and 0 < height <= 65536):
+        raise ConfigError(f"--width and --height must be between 1 and 65536, got {width}x{height}")
+    return width, height
+
+
+def open_camera_file(
+    path: Path,
+    *,
+    gps: Path | None,
+    gps_topic: str | None = None,
+    gps_offset_s: float | None = None,
+    time_offset_s: float | None = None,
+    sensor_size: tuple[int, int] | None = None,
+) -> CameraFileSource:
+    """A :class:`CameraFileSource` with its GPS file wired in (read and aligned when the poses are asked for).
+
+    Event times are absolute when the file carries absolute times (AEDAT4) or ``time_offset_s`` is given.
+    """
+    from evprep.sources.gps_files import AlignedGps, GpsFile, aligned_gps_track
+
+    if gps is None:
+        raise SourceError("a recording needs positions: give --gps FILE (NMEA, GPX, NavSatFix bag or CSV)",
+                          path=path)
+    offset_us = int(round(time_offset_s * 1e6)) if time_offset_s is not None else 0
+    source = CameraFileSource(path, sensor_size=sensor_size, time_offset_us=offset_us)
+    events_absolute = source.absolute_time or time_offset_s is not None
+    clock = ("absolute times" if events_absolute else
+             f"{KIND_NAMES[source.kind]} times are relative to the recording's start")
+
+    def remember(gps_file: GpsFile, aligned: AlignedGps) -> None:
+        source._counts.update(gps_file.counts)
+        source.gps_info = {"file": gps_file.path.name, "kind": gps_file.kind, "topic": gps_file.topic,
+                           "offset_us": aligned.offset_us, "alignment": aligned.reason}
+
+    def load() -> PoseTrack:
+        return aligned_gps_track(gps, events_absolute=events_absolute, events_clock=clock, offset_s=gps_offset_s,
+                                 topic=gps_topic, on_read=remember)
+
+    source._poses = load
+    return source
