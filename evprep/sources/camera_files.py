@@ -92,6 +92,14 @@ def _aedat4_header(path: Path) -> CameraFileHeader:
         with aedat.Decoder(path) as decoder:
             tracks = decoder.tracks()
     except Exception as err:  # faery raises RuntimeError with the Rust reason
+        size = path.stat().st_size
+        with path.open("rb") as fh:
+            fh.seek(14)
+            raw = fh.read(4)
+        needed = 18 + struct.unpack("<i", raw)[0] if len(raw) == 4 else 18
+        if size < needed:
+            raise FormatError(f"truncated AEDAT 4.0 file: the header needs {needed:,} bytes, the file has {size:,}",
+                              path=path) from err
         raise FormatError(f"unreadable AEDAT 4.0 header ({err})", path=path) from err
     events = [t for t in tracks if t.data_type == "events"]
     if not events:

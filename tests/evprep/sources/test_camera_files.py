@@ -1,0 +1,187 @@
+"""Camera files read on real bytes: the facts of shared/realdata/README.md, decoded here by faery through
+evprep's source, cross-checked against independent decoders (aedat, expelliarmus) where they read the kind."""
+
+import numpy as np
+import pytest
+
+from evprep.errors import FormatError, SourceError
+from evprep.events import EventChunk
+from evprep.sources.camera_files import CameraFileSource, aedat4_cut_offset, detect_camera_file
+from tests.evprep.realdata import real_file
+
+AEDAT4 = "tonic/sample.aedat4"
+FAERY_RAW = "faery/evt2.raw"
+EXPELLIARMUS_RAW = "expelliarmus/evt2_sample.raw"
+ES = "faery/dvs.es"
+
+
+def read_all(src: CameraFileSource, chunk: int = 1_000_000) -> EventChunk:
+    chunks = list(src.events(chunk))
+    assert all(c.is_time_ordered() for c in chunks)
+    return EventChunk.concatenate(chunks)
+
+
+# (file, kind, sensor size given, README count, README span µs (rounded as the README states it), sensor)
+FACTS = [
+    (AEDAT4, "aedat4", None, 111_954, 590_000, (320, 240)),
+    (FAERY_RAW, "evt2", (1280, 720), 521_252, 96_000, (1280, 720)),
+    (EXPELLIARMUS_RAW, "evt2", (1280, 720), 539_481, 50_000, (1280, 720)),
+    (ES, "es", None, 473_225, 999_000, (320, 240)),
+]
+
+
+@pytest.mark.parametrize(("name", "kind", "given", "count", "span_us", "size"), FACTS, ids=[f[0] for f in FACTS])
+def test_real_camera_files_match_the_readme_facts(name, kind, given, count, span_us, size):
+    src = CameraFileSource(real_file(name), sensor_size=given)
+    assert src.kind == kind
+    assert src.sensor_size == size
+    ev = read_all(src)
+    assert len(ev) == count
+    span = int(ev.t[-1] - ev.t[0])
+    assert abs(span - span_us) <= 1_000  # the README gives 0.59 s, 0.096 s, 50 ms, 0.999 s
+    assert src.counts()["events_out_of_bounds"] == 0
+
+
+def test_aedat4_is_absolute_dvxplorer_320x240_with_49_percent_on():
+    src = CameraFileSource(real_file(AEDAT4))
+    assert src.absolute_time and src.sensor_size_source == "header"
+    ev = read_all(src, chunk=10_000)
+    # 2020-11-16 (UTC) in absolute Unix µs, as recorded by DV
+    assert (int(ev.t[0]), int(ev.x[0]), int(ev.y[0]), int(ev.p[0])) == (1_605_537_493_718_345, 154, 204, 0)
+    assert (int(ev.t[-1]), int(ev.x[-1]), int(ev.y[-1]), int(ev.p[-1])) == (1_605_537_494_308_262, 88, 237, 1)
+    assert round(100 * ev.p.mean()) == 49
+    assert src.time_range_hint() == (int(ev.t[0]), int(ev.t[-1]))
+
+
+def test_aedat4_agrees_with_the_aedat_decoder():
+    aedat = pytest.importorskip("aedat")
+    packets = [p["events"] for p in aedat.Decoder(str(real_file(AEDAT4))) if "events" in p]
+    ref = np.concatenate(packets)
+    ev = read_all(CameraFileSource(real_file(AEDAT4)))
+    assert np.array_equal(ev.t, ref["t"].astype(np.int64))
+    assert np.array_equal(ev.x, ref["x"]) and np.array_equal(ev.y, ref["y"])
+    assert np.array_equal(ev.p, ref["on"].astype(np.uint8))
+
+
+@pytest.mark.parametrize("name", [FAERY_RAW, EXPELLIARMUS_RAW])
+def test_evt2_agrees_with_expelliarmus(name):
+    wizard = pytest.importorskip("expelliarmus").Wizard
+    ref = wizard(encoding="evt2").read(str(real_file(name)))
+    ev = read_all(CameraFileSource(real_file(name), sensor_size=(1280, 720)))
+    assert np.array_equal(ev.t, ref["t"].astype(np.int64))
+    assert np.array_equal(ev.x, ref["x"]) and np.array_equal(ev.y, ref["y"])
+    assert np.array_equal(ev.p, ref["p"].astype(np.uint8))
+
+
+def test_real_raw_headers_carry_no_size_and_the_events_fit_a_vga_sensor():
+    # Both real RAW files are from a Gen3 camera (plugin hal_plugin_gen3_fx3) whose header names no geometry:
+    # the README's 1280x720 is the decoder's fallback; every event lies inside 640x480.
+    header = detect_camera_file(real_file(FAERY_RAW))
+    assert header.sensor_size is None and header.details["plugin_name"] == "hal_plugin_gen3_fx3"
+    with pytest.raises(SourceError, match=r"does not give the sensor size \(camera plugin hal_plugin_gen3_fx3\); "
+                                          r"pass --width and --height"):
+        CameraFileSource(real_file(FAERY_RAW))
+    ev = read_all(CameraFileSource(real_file(FAERY_RAW), sensor_size=(640, 480)))
+    assert len(ev) == 521_252 and int(ev.x.max()) == 639 and int(ev.y.max()) == 479
+
+
+def test_event_stream_rows_are_turned_to_a_top_left_origin():
+    faery = pytest.importorskip("faery")
+    with faery.es.Decoder(str(real_file(ES)), 0) as decoder:
+        raw = np.concatenate(list(decoder))
+    ev = read_all(CameraFileSource(real_file(ES)))
+    assert np.array_equal(ev.y, 239 - raw["y"].astype(np.int64))
+    assert np.array_equal(ev.x, raw["x"]) and np.array_equal(ev.t, raw["t"].astype(np.int64))
+
+
+def evt3_copy(tmp_path, events: EventChunk, size=(640, 480)):
+    """An EVT 3.0 file written by faery's own encoder (no real EVT3 camera file was available)."""
+    from faery import EVENTS_DTYPE, evt
+
+    arr = np.zeros(len(events), dtype=EVENTS_DTYPE)
+    arr["t"], arr["x"], arr["y"], arr["on"] = events.t, events.x, events.y, events.p.astype(bool)
+    path = tmp_path / "copy.raw"
+    with evt.Encoder(str(path), "evt3", True, size, True) as enc:
+        for lo in range(0, len(arr), 50_000):
+            enc.write({"events": arr[lo : lo + 50_000]})
+    return path
+
+
+def test_evt3_written_by_faery_reads_back_exactly_with_its_header_size(tmp_path):
+    ev = read_all(CameraFileSource(real_file(FAERY_RAW), sensor_size=(640, 480)))
+    path = evt3_copy(tmp_path, ev)
+    src = CameraFileSource(path)
+    assert src.kind == "evt3" and src.sensor_size == (640, 480) and src.sensor_size_source == "header"
+    back = read_all(src)
+    for name in "txyp":
+        assert np.array_equal(getattr(back, name), getattr(ev, name))
+
+
+def test_evt3_time_wraps_past_24_bits(tmp_path):
+    # EVT3 time is 24 bits (16.7 s): a 40 s recording wraps twice; times must come back unwrapped.
+    rng = np.random.default_rng(0)
+    n = 100_000
+    t = np.sort(rng.integers(0, 40_000_000, n))
+    ev = EventChunk.from_arrays(rng.integers(0, 640, n), rng.integers(0, 480, n), t, rng.integers(0, 2, n))
+    back = read_all(CameraFileSource(evt3_copy(tmp_path, ev)))
+    assert np.array_equal(back.t, ev.t)
+
+
+def test_csv_text_with_comments_seconds_and_a_header(tmp_path):
+    text = tmp_path / "v2e.txt"
+    text.write_text("#!events.txt\n# format t x y p\n0.5 3 4 1\n0.500001 5 6 0\n1.25 7 8 1\n")
+    ev = read_all(CameraFileSource(text, sensor_size=(10, 10)))
+    assert ev.t.tolist() == [500_000, 500_001, 1_250_000] and ev.p.tolist() == [1, 0, 1]
+    table = tmp_path / "ev.csv"
+    table.write_text("x,y,p,timestamp_us\n1,2,-1,100\n3,4,1,200\nbad,4,1,300\n20,4,1,400\n")
+    src = CameraFileSource(table, sensor_size=(10, 10))
+    ev = read_all(src)
+    assert ev.t.tolist() == [100, 200] and ev.p.tolist() == [0, 1] and ev.x.tolist() == [1, 3]
+    assert src.counts() == {"events_out_of_bounds": 1, "csv_rows_unparsable": 1}
+
+
+def test_csv_needs_a_sensor_size(tmp_path):
+    path = tmp_path / "ev.csv"
+    path.write_text("1,2,3,1\n")
+    with pytest.raises(SourceError, match=r"ev.csv: the CSV text file does not give the sensor size; pass --width"):
+        CameraFileSource(path)
+
+
+def test_truncated_aedat4_keeps_every_complete_packet_and_counts_the_loss(tmp_path):
+    full = read_all(CameraFileSource(real_file(AEDAT4)))
+    cut = tmp_path / "cut.aedat4"
+    cut.write_bytes(real_file(AEDAT4).read_bytes()[:500_000])
+    src = CameraFileSource(cut)
+    ev = read_all(src)
+    assert 0 < len(ev) < len(full)
+    assert np.array_equal(ev.t, full.t[: len(ev)]) and np.array_equal(ev.x, full.x[: len(ev)])
+    offset = aedat4_cut_offset(cut)
+    assert src.counts()["aedat_packets_truncated"] == 1
+    assert src.counts()["aedat_bytes_lost"] == 500_000 - offset > 0
+
+
+def test_truncated_raw_keeps_the_events_before_the_cut_and_counts_the_partial_word(tmp_path):
+    full = read_all(CameraFileSource(real_file(FAERY_RAW), sensor_size=(640, 480)))
+    cut = tmp_path / "cut.raw"
+    cut.write_bytes(real_file(FAERY_RAW).read_bytes()[:1_000_001])
+    src = CameraFileSource(cut, sensor_size=(640, 480))
+    ev = read_all(src)
+    assert 0 < len(ev) < len(full) and np.array_equal(ev.t, full.t[: len(ev)])
+    assert src.counts()["raw_bytes_truncated"] == (1_000_001 - 166) % 4 == 3
+
+
+def test_unknown_kinds_are_refused_with_what_was_expected(tmp_path):
+    body = real_file(FAERY_RAW).read_bytes()[166:20_000]
+    unknown = tmp_path / "a.raw"
+    unknown.write_bytes(b"% Date 2020-09-25\n% evt 4.0\n" + body)
+    with pytest.raises(FormatError, match=r"unknown RAW event format '% evt 4.0' in the header; supported: evt 2.0, "
+                                          r"evt 2.1, evt 3.0 \(RAW\) and DAT"):
+        detect_camera_file(unknown)
+    silent = tmp_path / "b.raw"
+    silent.write_bytes(b"% Date 2020-09-25\n" + body)
+    with pytest.raises(FormatError, match=r"names no event format"):
+        detect_camera_file(silent)
+    binary = tmp_path / "c.bin"
+    binary.write_bytes(b"\x00\x01\x02garbage")
+    with pytest.raises(FormatError, match=r"not a known event file"):
+        detect_camera_file(binary)
