@@ -23,7 +23,7 @@ def test_real_nmea_drive():
     dist = np.hypot(np.diff(gps.track.easting), np.diff(gps.track.northing)).sum()
     assert 2_300 < dist < 2_400  # ~2.34 km
     assert gps.track.crs == "EPSG:32636"  # St Petersburg, 30.2° E
-    assert 59.9 < gps.track.lat.min() and gps.track.lat.max() < 60.1
+    assert gps.track.lat.min() > 59.9 and gps.track.lat.max() < 60.1
 
 
 def test_real_navsatfix_bag_is_found_by_type():
