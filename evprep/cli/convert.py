@@ -140,39 +140,6 @@ def _parse_size(value: str | None) -> tuple[int, int] | None:
     return width, height
 
 
-@click.command("h5")
-@click.argument("file", type=click.Path(path_type=Path))
-@output_option("Recording file to write (.h5).")
-@click.option("--poses", type=click.Path(path_type=Path),
-              help="CSV with timestamp_us,latitude,longitude or timestamp_us,easting,northing (events' clock).")
-@click.option("--sensor-size", help="WIDTHxHEIGHT (default: DSEC 640x480, v2e 346x260 or its frames' size).")
-@click.option("--time-offset", type=int, default=None,
-              help="µs added to the event times (default: DSEC's /t_offset; 0 for v2e).")
-@frames_option
-@compression_option
-@overwrite_option
-@quiet_option
-def convert_h5(file: Path, output: Path, poses: Path | None, sensor_size: str | None, time_offset: int | None,
-               frames: bool, compression: str, overwrite: bool, quiet: bool) -> None:
-    """Convert an event HDF5 file: DSEC layout or v2e --dvs_h5 output (detected)."""
-    from evprep.convert import convert as run_convert
-    from evprep.sources.h5events import H5EventsSource
-
-    size = _parse_size(sensor_size)
-    existing_file(file, "event .h5 file")
-    if poses is not None:
-        existing_file(poses, "pose .csv file")
-    source = H5EventsSource(file, poses, sensor_size=size, time_offset_us=time_offset)
-    try:
-        files = [file] + ([poses] if poses else [])
-        summary = run_convert(source, output, frames=frames, codec=compression, overwrite=overwrite,
-                              progress=not quiet, source_files=files)
-    finally:
-        source.close()
-    _echo_summary(summary)
-    click.echo(f"  layout {source.layout}, sensor {source.sensor_size[0]}x{source.sensor_size[1]}")
-
-
 def gps_options(f: F) -> F:
     """``--gps FILE``, ``--gps-topic`` and ``--gps-offset`` (shared by ``convert events`` and ``convert h5``)."""
     f = click.option("--gps-offset", type=float, default=None,
@@ -182,6 +149,52 @@ def gps_options(f: F) -> F:
     return click.option("--gps", type=click.Path(path_type=Path),
                         help="GPS file: NMEA, GPX, ROS1 bag with sensor_msgs/NavSatFix, or CSV time,lat,lon[,alt] "
                              "(detected from the bytes).")(f)
+
+
+@click.command("h5")
+@click.argument("file", type=click.Path(path_type=Path))
+@output_option("Recording file to write (.h5).")
+@click.option("--poses", type=click.Path(path_type=Path),
+              help="CSV with timestamp_us,latitude,longitude or timestamp_us,easting,northing (events' clock).")
+@gps_options
+@click.option("--sensor-size", help="WIDTHxHEIGHT (default: DSEC 640x480, v2e 346x260 or its frames' size).")
+@click.option("--time-offset", type=int, default=None,
+              help="µs added to the event times (default: DSEC's /t_offset; 0 for v2e).")
+@frames_option
+@compression_option
+@overwrite_option
+@quiet_option
+def convert_h5(file: Path, output: Path, poses: Path | None, gps: Path | None, gps_topic: str | None,
+               gps_offset: float | None, sensor_size: str | None, time_offset: int | None, frames: bool,
+               compression: str, overwrite: bool, quiet: bool) -> None:
+    """Convert an event HDF5 file: DSEC layout or v2e --dvs_h5 output (detected)."""
+    from evprep.convert import convert as run_convert
+    from evprep.sources.gps_files import aligned_gps_track
+    from evprep.sources.h5events import H5EventsSource
+
+    size = _parse_size(sensor_size)
+    if poses is not None and gps is not None:
+        raise ConfigError("give --poses or --gps, not both")
+    if gps is None and (gps_topic is not None or gps_offset is not None):
+        raise ConfigError("--gps-topic and --gps-offset need --gps")
+    existing_file(file, "event .h5 file")
+    for extra, what in ((poses, "pose .csv file"), (gps, "GPS file")):
+        if extra is not None:
+            existing_file(extra, what)
+    source = H5EventsSource(file, poses, sensor_size=size, time_offset_us=time_offset)
+    try:
+        if gps is not None:
+            absolute = source.absolute_time or time_offset is not None
+            clock = "absolute times" if absolute else f"{source.layout} times are relative"
+            source.pose_loader = lambda: aligned_gps_track(gps, events_absolute=absolute, events_clock=clock,
+                                                      offset_s=gps_offset, topic=gps_topic)
+        files = [file] + [p for p in (poses, gps) if p is not None]
+        summary = run_convert(source, output, frames=frames, codec=compression, overwrite=overwrite,
+                              progress=not quiet, source_files=files)
+    finally:
+        source.close()
+    _echo_summary(summary)
+    click.echo(f"  layout {source.layout}, sensor {source.sensor_size[0]}x{source.sensor_size[1]}")
 
 
 @click.command("events")

@@ -215,7 +215,7 @@ class CameraFileSource:
         self.sensor_size = sensor_size or self.header.sensor_size  # type: ignore[assignment]
         self.sensor_size_source = "options" if sensor_size else "header"
         self.time_offset_us = int(time_offset_us)
-        self._poses = poses
+        self.pose_loader = poses  # positions from a GPS file, read when asked for
         self._counts: dict[str, int] = {"events_out_of_bounds": 0}
         self.events_read = 0
         self.gps_info: dict[str, Any] = {}
@@ -365,10 +365,10 @@ class CameraFileSource:
 
     # -- poses, frames, provenance --------------------------------------------------------------------
     def poses(self) -> PoseTrack:
-        if self._poses is None:
+        if self.pose_loader is None:
             raise SourceError("a recording needs positions: give --gps FILE (NMEA, GPX, NavSatFix bag or CSV)",
                               path=self.path)
-        return self._poses()  # type: ignore[no-any-return]
+        return self.pose_loader()  # type: ignore[no-any-return]
 
     def frames(self) -> Iterator[Frame]:
         return iter(())
@@ -463,5 +463,5 @@ def open_camera_file(
         return aligned_gps_track(gps, events_absolute=events_absolute, events_clock=clock, offset_s=gps_offset_s,
                                  topic=gps_topic, on_read=remember)
 
-    source._poses = load
+    source.pose_loader = load
     return source

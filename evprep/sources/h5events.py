@@ -16,7 +16,7 @@ Neither layout carries positions (an evprep recording does and is read back); gi
 from __future__ import annotations
 
 import csv
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -128,9 +128,11 @@ class H5EventsSource:
         *,
         sensor_size: tuple[int, int] | None = None,
         time_offset_us: int | None = None,
+        poses: Callable[[], PoseTrack] | None = None,
     ) -> None:
         self.path = Path(path)
         self.poses_csv = poses_csv
+        self.pose_loader = poses  # positions from elsewhere (a GPS file), read when asked for
         self._h5 = open_h5(self.path, "an event .h5 file")
         try:
             self.layout = detect_layout(self._h5, self.path)
@@ -194,7 +196,14 @@ class H5EventsSource:
         self._counts["events_out_of_bounds"] = outside
 
     # -- poses and frames ---------------------------------------------------------------------------
+    @property
+    def absolute_time(self) -> bool:
+        """DSEC's ``/t_offset`` (and an evprep recording's) is absolute µs; v2e times start at the video's start."""
+        return self.layout == "dsec" and self.time_offset_us > 0
+
     def poses(self) -> PoseTrack:
+        if self.pose_loader is not None:
+            return self.pose_loader()
         if self.poses_csv is not None:
             return read_pose_csv(self.poses_csv)
         if "poses" in self._h5 and all(k in self._h5["poses"] for k in ("t", "easting", "northing")):

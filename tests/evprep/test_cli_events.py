@@ -138,3 +138,16 @@ def test_truncated_aedat4_converts_what_came_before_the_cut_and_counts_it(in_tmp
     assert out.splitlines()[1] == "  events 59,065 over 0.3 s, frames 0, poses 360 (EPSG:32636, 2,341 m)"
     assert out.splitlines()[4] == ("  skipped or repaired: aedat_bytes_lost 5,910, aedat_packets_truncated 1, "
                                    "nmea_proprietary 360, nmea_repeated_fixes 360, nmea_sentences_ignored 2,121")
+
+
+def test_convert_h5_takes_a_gps_file_too(in_tmp):
+    code, out = run("convert", "events", real_file(AEDAT4), "--gps", real_file(NMEA), "--gps-offset", GPS_OFFSET_S,
+                    "-o", "rec.h5", "-q")
+    assert code == 0, out
+    # An evprep recording is DSEC layout with an absolute /t_offset: the same GPS offset applies.
+    code, out = run("convert", "h5", "rec.h5", "--gps", real_file(NMEA), "--gps-offset", GPS_OFFSET_S, "-o",
+                    "again.h5", "-q")
+    assert code == 0, out
+    assert out.splitlines()[1] == "  events 111,954 over 0.6 s, frames 0, poses 360 (EPSG:32636, 2,341 m)"
+    code, out = run("convert", "h5", "rec.h5", "--gps", real_file(NMEA), "--poses", "rec.h5", "-o", "x.h5", "-q")
+    assert (code, out) == (1, "Error: give --poses or --gps, not both\n")

@@ -185,3 +185,20 @@ def test_unknown_kinds_are_refused_with_what_was_expected(tmp_path):
     binary.write_bytes(b"\x00\x01\x02garbage")
     with pytest.raises(FormatError, match=r"not a known event file"):
         detect_camera_file(binary)
+
+
+def test_dat_written_by_faery_reads_back(tmp_path):
+    from faery import dat
+
+    ev = read_all(CameraFileSource(real_file(EXPELLIARMUS_RAW), sensor_size=(640, 480)))
+    packet = np.zeros(len(ev), dtype=[("t", "<u8"), ("x", "<u2"), ("y", "<u2"), ("payload", "u1")])
+    packet["t"], packet["x"], packet["y"], packet["payload"] = ev.t, ev.x, ev.y, ev.p
+    path = tmp_path / "cd.dat"
+    with dat.Encoder(str(path), "dat2", "cd", True, (640, 480)) as enc:
+        enc.write(packet)
+    src = CameraFileSource(path)
+    assert src.kind == "dat" and src.sensor_size == (640, 480)
+    back = read_all(src)
+    assert len(back) == 539_481
+    assert np.array_equal(back.x, ev.x) and np.array_equal(back.p, ev.p)
+    assert np.array_equal(back.t - back.t[0], ev.t - ev.t[0])
