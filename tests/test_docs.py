@@ -1,11 +1,13 @@
-"""Every command has help text and is documented in the README (sqlite-utils' rule)."""
+"""Every command has help text and is documented in the README or a page of docs/ (sqlite-utils' rule)."""
 
 from pathlib import Path
 
 import click
 import pytest
 
-README = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+ROOT = Path(__file__).resolve().parents[1]
+README = (ROOT / "README.md").read_text()
+DOCS = README + "".join(page.read_text() for page in sorted((ROOT / "docs").glob("*.md")))
 
 
 def command_paths(group: click.Group, prefix: str):
@@ -30,4 +32,4 @@ def all_commands():
 @pytest.mark.parametrize(("path", "cmd"), all_commands(), ids=lambda v: v if isinstance(v, str) else "")
 def test_command_has_help_and_is_in_the_readme(path, cmd):
     assert (cmd.help or "").strip(), f"{path} has no help text"
-    assert f"`{path}" in README, f"{path} is not documented in README.md"
+    assert f"`{path}" in DOCS, f"{path} is not documented in README.md or docs/*.md"

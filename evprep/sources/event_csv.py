@@ -2,10 +2,11 @@
 
 Rules (docs/sources.md): lines starting with ``#`` are comments; the separator is a comma, a semicolon
 or whitespace, taken from the first data line; a first line with letters is a header naming the columns
-(``t``/``time``/``timestamp``/``t_us``, ``x``, ``y``, ``p``/``pol``/``polarity``/``on``), else the order is
-``t x y p``. Integer times are µs, decimal times are seconds (v2e writes float seconds); a column named
-``*_us`` is µs either way. ``p > 0`` is ON (so both 0/1 and -1/+1 work). Rows that do not parse as numbers
-are skipped and counted (``csv_rows_unparsable``). Read in chunks with pandas' C parser.
+(``t``/``time``/``timestamp``/``t_us``, ``x``, ``y``, ``p``/``pol``/``polarity``/``on``; faery's ``x@W``,
+``y@H`` also give the sensor size), else the order is ``t x y p``. Integer times are µs, decimal times
+are seconds (v2e writes float seconds); a column named ``*_us`` is µs either way. ``p > 0`` is ON (so
+both 0/1 and -1/+1 work). Rows that do not parse as numbers are skipped and counted
+(``csv_rows_unparsable``). Read in chunks with pandas' C parser.
 """
 
 from __future__ import annotations
@@ -48,7 +49,15 @@ def _layout(path: Path) -> tuple[str, list[int] | None, list[str] | None, int]:
     return sep, [0, 1, 2, 3], None, skipped
 
 
+def csv_sensor_size(path: Path) -> tuple[int, int] | None:
+    """The size faery writes into its CSV header (``t,x@320,y@240,on``), else None."""
+    _sep, _order, names, _skipped = _layout(path)
+    found = {m.group(1): int(m.group(2)) for n in names or [] if (m := re.fullmatch(r"([xy])@(\d+)", n))}
+    return (found["x"], found["y"]) if "x" in found and "y" in found else None
+
+
 def _columns_from_header(path: Path, names: list[str]) -> tuple[list[int], bool]:
+    names = [re.sub(r"@\d+$", "", n) for n in names]  # faery's x@WIDTH, y@HEIGHT
     idx: list[int] = []
     for key, aliases in COLUMN_NAMES.items():
         found = next((i for i, n in enumerate(names) if n in aliases), None)

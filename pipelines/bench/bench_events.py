@@ -1,0 +1,197 @@
+"""Benchmark of ``evprep convert events``: decode rates per camera-file format and the end-to-end conversion.
+
+Run: ``.venv/bin/python pipelines/bench/bench_events.py [--events 5000000] [--out /tmp/evprep-bench-events]``
+
+The files are real events: the AEDAT4 sample of shared/realdata (DVXplorer, 111,954 events in 0.59 s)
+repeated back to back in time until ``--events`` events, written in each format by faery's own writers
+(AEDAT4 LZ4, RAW EVT 2.0 and 3.0, Event Stream, CSV). Prints, measured in this run (one process):
+
+1. per format, M events per CPU second (best of ``--repeat``) of
+   * evprep's ``CameraFileSource.events()`` (faery's Rust decoders, packets gathered into 1 M-event chunks
+     of the evprep dtypes, sensor bounds checked),
+   * faery's own Python-level path (``faery.events_stream_from_file``: its ``Decoder`` class, packets as
+     they come, the ES row flip in numpy),
+   * an independent decoder where one reads the format (aedat for AEDAT4, expelliarmus for EVT 2.0/3.0),
+   with the event counts of all three compared;
+2. ``evprep convert events`` end to end (a subprocess: decode + time-order guard + ms index + blosc-lz4 HDF5
+   writes + GPS) on the AEDAT4 and EVT3 files and on files 10× longer: wall time of the whole process
+   (interpreter start and imports included), M events/s, peak RSS, and the command's own summary
+   ("converted in …": from opening the source to the published file).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+REALDATA = Path(os.environ.get("EVPREP_REALDATA", ROOT / ".." / "shared" / "realdata"))
+SAMPLE = REALDATA / "tonic" / "sample.aedat4"
+SIZE = (320, 240)
+PACKET = 65_536
+
+
+def sample_events(path: Path) -> np.ndarray:
+    from faery import aedat
+
+    with aedat.Decoder(str(path)) as decoder:
+        return np.concatenate([p for t, p in decoder if t.data_type == "events"])  # type: ignore[misc]
+
+
+def tiled(base: np.ndarray, n_events: int) -> Iterator[np.ndarray]:
+    """``base`` repeated back to back in time (t from 0) until ``n_events`` events, in faery packets."""
+    t0 = int(base["t"][0])
+    period = int(base["t"][-1]) - t0 + 1
+    copy = base.copy()
+    copy["t"] -= t0
+    done, k = 0, 0
+    while done < n_events:
+        block = copy[: n_events - done].copy()
+        block["t"] += k * period
+        for lo in range(0, len(block), PACKET):
+            yield block[lo : lo + PACKET]
+        done += len(block)
+        k += 1
+
+
+def write_files(base: np.ndarray, n_events: int, out: Path, tag: str, kinds: tuple[str, ...]) -> dict[str, Path]:
+    from faery.file_encoder import events_to_file
+
+    paths: dict[str, Path] = {}
+    for kind in kinds:
+        suffix = {"aedat4": ".aedat4", "evt2": ".raw", "evt3": ".raw", "es": ".es", "csv": ".csv"}[kind]
+        path = out / f"{tag}-{kind}{suffix}"
+        if not path.exists():
+            n = n_events // 10 if kind == "csv" else n_events  # text is slow to write and read
+            version = kind if kind in ("evt2", "evt3") else None
+            events_to_file(tiled(base, n), str(path), SIZE, version=version, zero_t0=True,
+                           use_write_suffix=False)
+        paths[kind] = path
+    return paths
+
+
+def best_rate(fn: Callable[[], int], repeat: int) -> tuple[int, float]:
+    best = float("inf")
+    n = 0
+    for _ in range(repeat):
+        c0 = time.process_time()
+        n = fn()
+        best = min(best, time.process_time() - c0)
+    return n, best
+
+
+def decode_evprep(path: Path) -> int:
+    from evprep.sources.camera_files import CameraFileSource
+
+    src = CameraFileSource(path, sensor_size=SIZE if path.suffix in (".raw", ".csv") else None)
+    return sum(len(c) for c in src.events())
+
+
+def decode_faery_python(path: Path) -> int:
+    import faery
+
+    return sum(len(p) for p in faery.events_stream_from_file(str(path), dimensions_fallback=SIZE))
+
+
+def decode_independent(kind: str, path: Path) -> tuple[str, int] | None:
+    if kind == "aedat4":
+        try:
+            import aedat
+        except ImportError:
+            return None
+        return "aedat", sum(len(p["events"]) for p in aedat.Decoder(str(path)) if "events" in p)
+    if kind in ("evt2", "evt3"):
+        try:
+            from expelliarmus import Wizard
+        except ImportError:
+            return None
+        return "expelliarmus", len(Wizard(encoding=kind).read(str(path)))
+    return None
+
+
+def bench_decoders(paths: dict[str, Path], repeat: int) -> None:
+    for kind, path in paths.items():
+        decode_evprep(path)  # warm-up: imports and the page cache, outside the timings
+        decode_faery_python(path)
+        n, ours = best_rate(lambda p=path: decode_evprep(p), repeat)
+        n_f, theirs = best_rate(lambda p=path: decode_faery_python(p), repeat)
+        line = (f"decode {kind:6s} {n:>11,} events ({path.stat().st_size / 1e6:6.1f} MB): evprep {n / ours / 1e6:6.1f}"
+                f" M ev/s, faery Python path {n_f / theirs / 1e6:6.1f} M ev/s")
+        c0 = time.process_time()
+        other = decode_independent(kind, path)
+        if other is not None:
+            name, n_o = other
+            rate = n_o / (time.process_time() - c0) / 1e6
+            line += f", {name} {rate:6.1f} M ev/s (whole file at once)"
+            assert n_o == n, f"{name} decodes {n_o} events, evprep {n}"
+        assert n_f == n, f"faery's Python path decodes {n_f} events, evprep {n}"
+        print(line, flush=True)
+
+
+def write_gps_csv(path: Path, span_s: float) -> None:
+    """A straight drive north at 10 m/s, 1 Hz, on the files' relative clock (t from 0)."""
+    rows = ["t_us,lat,lon"]
+    for k in range(int(span_s) + 3):
+        rows.append(f"{(k - 1) * 1_000_000},{60.0 + k * 10 / 111_320:.8f},30.0")
+    path.write_text("\n".join(rows) + "\n")
+
+
+def convert_child(path: Path, gps: Path, out: Path) -> tuple[float, float, str]:
+    args = ["convert", "events", str(path), "--gps", str(gps), "--gps-offset", "0", "-o", str(out), "--overwrite",
+            "-q"]
+    # The child reports its own peak RSS after the command (click exits through SystemExit).
+    wrapper = ("import resource, runpy, sys; sys.argv = ['evprep', *sys.argv[1:]]; "
+               "exec(\"try:\\n runpy.run_module('evprep', run_name='__main__')\\nexcept SystemExit:\\n pass\"); "
+               "print('PEAK', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, file=sys.stderr)")
+    started = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-c", wrapper, *args], capture_output=True, text=True, check=False,
+                          cwd=ROOT, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
+    wall = time.perf_counter() - started
+    if proc.returncode != 0 or "PEAK" not in proc.stderr:
+        raise SystemExit(f"convert failed: {proc.stdout}{proc.stderr}")
+    peak = float(proc.stderr.rsplit("PEAK", 1)[1].split()[0])
+    lines = proc.stdout.splitlines()
+    return wall, peak, f"{lines[1].strip()}; {lines[2].strip()}"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
+    parser.add_argument("--events", type=int, default=5_000_000)
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--out", type=Path, default=Path("/tmp/evprep-bench-events"))
+    parser.add_argument("--keep", action="store_true", help="Keep the files (default: delete them at the end).")
+    args = parser.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    base = sample_events(SAMPLE)
+    print(f"base: {SAMPLE.name}, {len(base):,} real events, tiled to {args.events:,} (CSV {args.events // 10:,})",
+          flush=True)
+    paths = write_files(base, args.events, args.out, "1x", ("aedat4", "evt2", "evt3", "es", "csv"))
+    bench_decoders(paths, args.repeat)
+    long_paths = write_files(base, 10 * args.events, args.out, "10x", ("aedat4", "evt3"))
+    period_s = (int(base["t"][-1]) - int(base["t"][0]) + 1) / 1e6
+    gps = args.out / "gps.csv"
+    write_gps_csv(gps, 10 * args.events / len(base) * period_s)
+    for kind in ("aedat4", "evt3"):
+        for tag, path in (("1x", paths[kind]), ("10x", long_paths[kind])):
+            n = args.events * (10 if tag == "10x" else 1)
+            wall, peak, summary = convert_child(path, gps, args.out / f"{tag}-{kind}.h5")
+            print(f"convert events {kind:6s} {tag:>3s} ({path.stat().st_size / 1e6:7.1f} MB, {n:,} events): "
+                  f"{wall:5.1f} s wall, {n / wall / 1e6:5.1f} M events/s, peak RSS {peak:5.0f} MB  [{summary}]",
+                  flush=True)
+    print(f"(this process: peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB)")
+    if not args.keep:
+        for path in args.out.iterdir():
+            path.unlink()
+        args.out.rmdir()
+
+
+if __name__ == "__main__":
+    main()
