@@ -178,9 +178,8 @@ def convert_h5(file: Path, output: Path, poses: Path | None, gps: Path | None, g
     if gps is None and (gps_topic is not None or gps_offset is not None):
         raise ConfigError("--gps-topic and --gps-offset need --gps")
     existing_file(file, "event .h5 file")
-    for extra, what in ((poses, "pose .csv file"), (gps, "GPS file")):
-        if extra is not None:
-            existing_file(extra, what)
+    if poses is not None:  # a --gps file or ROS2 bag folder is checked by its reader
+        existing_file(poses, "pose .csv file")
     source = H5EventsSource(file, poses, sensor_size=size, time_offset_us=time_offset)
     try:
         if gps is not None:
@@ -217,8 +216,6 @@ def convert_events(file: Path, output: Path, gps: Path | None, gps_topic: str | 
 
     size = sensor_size_option(width, height)
     existing_file(file, "event file")
-    if gps is not None:
-        existing_file(gps, "GPS file")
     source = open_camera_file(file, gps=gps, gps_topic=gps_topic, gps_offset_s=gps_offset,
                               time_offset_s=time_offset, sensor_size=size)
     files = [file] + ([gps] if gps else [])

@@ -8,8 +8,9 @@ and :func:`aligned_gps_track` does both (the entry point of ``--gps`` and ``--gp
   ``$GP``/``$GN``/…; proprietary and vendor lines counted and skipped);
 * **GPX** — gpxpy; track points, else route points, else waypoints; points without ``<time>`` are skipped
   and counted, a file with none is refused;
-* **NavSatFix bag** — every topic of type ``sensor_msgs/NavSatFix`` (``--gps-topic`` picks one when there
-  are several), through the MVSEC reader's NavSatFix code;
+* **NavSatFix bag** — ROS1 ``.bag`` or a ROS2 bag folder (sqlite3 or mcap, rosbags): every topic of type
+  ``sensor_msgs/NavSatFix`` (``--gps-topic`` picks one when there are several), through the MVSEC reader's
+  NavSatFix code;
 * **CSV** — a header naming a time column (``time``/``timestamp``/``utc``: ISO 8601 or Unix seconds;
   ``timestamp_us``/``time_us``/``t_us``: µs; ``timestamp_ns``: ns), ``lat``/``latitude`` and
   ``lon``/``lng``/``longitude``, optionally ``alt``/``altitude``/``ele``/``elevation``.
@@ -27,13 +28,14 @@ import datetime as dt
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from evprep.errors import FormatError, SourceError
 from evprep.geo import PoseTrack, sort_unique_times, track_from_wgs84
 
-GPS_KINDS = ("nmea", "gpx", "bag", "csv")
+GPS_KINDS = ("nmea", "gpx", "bag", "bag2", "csv")
 ABSOLUTE_AFTER_US = 1_000_000_000 * 1_000_000  # 2001-09-09: earlier numeric CSV times count as relative
 CSV_TIME_COLUMNS = {
     "time": 1.0, "timestamp": 1.0, "utc": 1.0, "t": 1.0, "time_s": 1.0, "timestamp_s": 1.0,
@@ -68,11 +70,16 @@ def detect_gps_kind(path: Path) -> str:
     if not path.exists():
         raise SourceError("no such file", path=path)
     if path.is_dir():
-        raise SourceError("is a folder, expected a GPS file (NMEA, GPX, NavSatFix .bag or CSV)", path=path)
+        if (path / "metadata.yaml").is_file():
+            return "bag2"
+        raise SourceError("is a folder without metadata.yaml, expected a GPS file (NMEA, GPX, NavSatFix bag or "
+                          "CSV) or a ROS2 bag folder", path=path)
     with path.open("rb") as fh:
         head = fh.read(4096)
     if head.startswith(b"#ROSBAG"):
         return "bag"
+    if head.startswith((b"SQLite format 3\0", b"\x89MCAP")):
+        raise FormatError("a ROS2 bag storage file: give the bag's folder (with metadata.yaml)", path=path)
     text = head.lstrip(b"\xef\xbb\xbf \t\r\n")
     if text.startswith(b"<") and b"<gpx" in head:
         return "gpx"
@@ -91,14 +98,14 @@ def read_gps_file(path: Path, *, topic: str | None = None) -> GpsFile:
     """The fixes of a GPS file of any supported kind (detected from its bytes)."""
     path = Path(path)
     kind = detect_gps_kind(path)
-    if topic is not None and kind != "bag":
+    if topic is not None and kind not in ("bag", "bag2"):
         raise SourceError(f"--gps-topic applies to bags only; this is a {kind.upper()} file", path=path)
     if kind == "nmea":
         return _read_nmea(path)
     if kind == "gpx":
         return _read_gpx(path)
-    if kind == "bag":
-        return _read_navsatfix_bag(path, topic)
+    if kind in ("bag", "bag2"):
+        return _read_navsatfix_bag(path, topic, ros2=kind == "bag2")
     return _read_csv(path)
 
 
@@ -148,11 +155,11 @@ def _utc_us(stamp: dt.datetime) -> int:
     return int(stamp.timestamp()) * 1_000_000 + stamp.microsecond
 
 
-def _read_navsatfix_bag(path: Path, topic: str | None) -> GpsFile:
+def _read_navsatfix_bag(path: Path, topic: str | None, *, ros2: bool = False) -> GpsFile:
     from evprep.sources.rosbag import available_topics, navsatfix_track, open_bag
     from evprep.sources.rosmsgs import NAVSATFIX, ros1_name
 
-    reader = open_bag(path)
+    reader, decode = _open_ros2(path) if ros2 else (open_bag(path), None)
     try:
         topics = sorted({c.topic for c in reader.connections if c.msgtype == NAVSATFIX})
         if topic is None:
@@ -168,10 +175,24 @@ def _read_navsatfix_bag(path: Path, topic: str | None) -> GpsFile:
                               path=path)
         conns = [c for c in reader.connections if c.topic == topic]
         counts: dict[str, int] = {}
-        track = navsatfix_track(reader, path, conns, topic, counts)
+        track = navsatfix_track(reader, path, conns, topic, counts, decode)
     finally:
         reader.close()
-    return GpsFile(path, "bag", track, True, counts, topic=topic)
+    return GpsFile(path, "bag2" if ros2 else "bag", track, True, counts, topic=topic)
+
+
+def _open_ros2(path: Path) -> tuple[Any, Callable[[bytes, str], Any]]:
+    """A ROS2 bag folder (sqlite3 or mcap storage) and the CDR decoder of the ROS2 message types."""
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    reader = Reader(path)
+    try:
+        reader.open()
+    except Exception as err:  # rosbags raises several kinds for damaged metadata or storage
+        raise FormatError(f"not a readable ROS2 bag ({err})", path=path) from err
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    return reader, store.deserialize_cdr
 
 
 def _read_csv(path: Path) -> GpsFile:

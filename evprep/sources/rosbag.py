@@ -220,18 +220,21 @@ def stamp_us(header: Any, record_ns: int) -> int:
     return int(stamp.sec) * 1_000_000 + int(stamp.nanosec) // 1000
 
 
-def navsatfix_track(reader: Any, path: Path, conns: list[Any], topic: str, counts: dict[str, int]) -> PoseTrack:
+def navsatfix_track(reader: Any, path: Path, conns: list[Any], topic: str, counts: dict[str, int],
+                    decode: Any = None) -> PoseTrack:
     """The valid fixes of a ``sensor_msgs/NavSatFix`` topic as a UTM :class:`~evprep.geo.PoseTrack`.
 
     A fix is valid when its status is >= 0 (STATUS_NO_FIX is -1) and lat/lon are finite; invalid fixes
     (``gps_fixes_invalid``) and repeated stamps (``gps_fixes_duplicate_time``) are counted in ``counts``.
-    Times are the header stamps (the record time where a stamp is unset).
+    Times are the header stamps (the record time where a stamp is unset). ``decode(raw, msgtype)`` turns a
+    raw message into an object (default: ROS1 deserialisation; a ROS2 bag passes its CDR decoder).
     """
     from evprep.sources.rosmsgs import NAVSATFIX
 
+    decode = decode or deserialize
     t, lat, lon, alt, status = [], [], [], [], []
     for _conn, t_ns, raw in reader.messages(connections=conns):
-        msg = deserialize(raw, NAVSATFIX)
+        msg = decode(raw, NAVSATFIX)
         t.append(stamp_us(msg.header, t_ns))
         lat.append(msg.latitude)
         lon.append(msg.longitude)

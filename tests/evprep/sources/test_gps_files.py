@@ -118,3 +118,30 @@ def test_alignment_rules():
     with pytest.raises(SourceError, match=r"cannot align the GPS \(absolute UTC times\) with the events \(RAW times "
                                           r"are relative\): give --gps-offset SECONDS"):
         align_gps(gps, events_absolute=False, events_clock="RAW times are relative", offset_s=None)
+
+
+def test_ros2_navsatfix_bag_folder(tmp_path):
+    """The real /fix messages re-recorded into a ROS2 bag (rosbags' writer, sqlite3) read back the same."""
+    from rosbags.rosbag1 import Reader
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ros1 = get_typestore(Stores.ROS1_NOETIC)
+    ros2 = get_typestore(Stores.ROS2_HUMBLE)
+    folder = tmp_path / "gps_bag"
+    with Reader(real_file(BAG)) as src, Writer(folder, version=9) as dst:
+        conn = dst.add_connection("/gnss/fix", "sensor_msgs/msg/NavSatFix", typestore=ros2)
+        for c, t_ns, raw in src.messages(connections=[c for c in src.connections if c.topic == "/fix"]):
+            msg = ros1.deserialize_ros1(raw, c.msgtype)
+            header = ros2.types["std_msgs/msg/Header"](stamp=msg.header.stamp, frame_id=msg.header.frame_id)
+            fix = ros2.types["sensor_msgs/msg/NavSatFix"](
+                header=header, status=msg.status, latitude=msg.latitude, longitude=msg.longitude,
+                altitude=msg.altitude, position_covariance=msg.position_covariance,
+                position_covariance_type=msg.position_covariance_type)
+            dst.write(conn, t_ns, ros2.serialize_cdr(fix, "sensor_msgs/msg/NavSatFix"))
+    gps = read_gps_file(folder)
+    ref = read_gps_file(real_file(BAG))
+    assert gps.kind == "bag2" and gps.topic == "/gnss/fix"
+    assert np.array_equal(gps.track.t, ref.track.t) and np.array_equal(gps.track.lat, ref.track.lat)
+    with pytest.raises(FormatError, match=r"a ROS2 bag storage file: give the bag's folder"):
+        read_gps_file(next(folder.glob("*.db3")))
