@@ -151,3 +151,19 @@ def test_convert_h5_takes_a_gps_file_too(in_tmp):
     assert out.splitlines()[1] == "  events 111,954 over 0.6 s, frames 0, poses 360 (EPSG:32636, 2,341 m)"
     code, out = run("convert", "h5", "rec.h5", "--gps", real_file(NMEA), "--poses", "rec.h5", "-o", "x.h5", "-q")
     assert (code, out) == (1, "Error: give --poses or --gps, not both\n")
+
+
+def test_csv_events_out_of_order_and_outside_the_sensor_follow_the_project_rules(in_tmp):
+    events = in_tmp / "ev.csv"
+    events.write_text("t,x,y,p\n" + "".join(f"{t},{t % 8},{t % 6},{t % 2}\n" for t in range(0, 2_000_000, 1000))
+                      + "1500000,3,3,1\n2000500,9,1,1\n")  # one event back in time, one outside 8x6
+    gps = in_tmp / "gps.csv"
+    gps.write_text("t_us,lat,lon\n0,60.0,30.0\n1000000,60.0001,30.0\n2500000,60.0002,30.0\n")
+    code, out = run("convert", "events", events, "--gps", gps, "--gps-offset", "0", "--width", "8", "--height", "6",
+                    "-o", "out.h5", "-q")
+    assert code == 0, out
+    lines = out.splitlines()
+    assert lines[1] == "  events 2,001 over 2.0 s, frames 0, poses 3 (EPSG:32636, 22 m)"
+    assert lines[4] == "  skipped or repaired: chunks_reordered 1, events_out_of_bounds 1"
+    assert lines[5] == "  CSV text, sensor 8x6 (from the options), relative times"
+    assert lines[6] == "  GPS CSV: --gps-offset +0.000000 s"
