@@ -13,15 +13,17 @@ repeated back to back in time until ``--events`` events, written in each format 
      they come, the ES row flip in numpy),
    * an independent decoder where one reads the format (aedat for AEDAT4, expelliarmus for EVT 2.0/3.0),
    with the event counts of all three compared;
-2. ``evprep convert events`` end to end (a subprocess: decode + time-order guard + ms index + blosc-lz4 HDF5
-   writes + GPS) on the AEDAT4 and EVT3 files and on files 10× longer: wall time of the whole process
-   (interpreter start and imports included), M events/s, peak RSS, and the command's own summary
-   ("converted in …": from opening the source to the published file).
+2. ``evprep convert events`` end to end (in a fresh subprocess, the command's two library calls
+   ``open_camera_file`` + ``convert``: detection, GPS, decode, time-order guard, ms index, blosc-lz4 HDF5
+   writes, atomic publish) on the AEDAT4 and EVT3 files and on files 10× longer: M events per CPU second
+   and per wall second, and the subprocess's peak RSS. On a shared machine the CPU rate is the one to
+   compare (the wall rate depends on the other jobs).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import resource
 import subprocess
@@ -144,22 +146,38 @@ def write_gps_csv(path: Path, span_s: float) -> None:
     path.write_text("\n".join(rows) + "\n")
 
 
-def convert_child(path: Path, gps: Path, out: Path) -> tuple[float, float, str]:
-    args = ["convert", "events", str(path), "--gps", str(gps), "--gps-offset", "0", "-o", str(out), "--overwrite",
-            "-q"]
-    # The child reports its own peak RSS after the command (click exits through SystemExit).
-    wrapper = ("import resource, runpy, sys; sys.argv = ['evprep', *sys.argv[1:]]; "
-               "exec(\"try:\\n runpy.run_module('evprep', run_name='__main__')\\nexcept SystemExit:\\n pass\"); "
-               "print('PEAK', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, file=sys.stderr)")
-    started = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-c", wrapper, *args], capture_output=True, text=True, check=False,
-                          cwd=ROOT, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
-    wall = time.perf_counter() - started
-    if proc.returncode != 0 or "PEAK" not in proc.stderr:
+def peak_rss_mb() -> float:
+    """This process's peak RSS. Linux's VmHWM belongs to the address space, so unlike ``ru_maxrss`` (which a
+    child inherits from the parent it was started from) it starts afresh at exec."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def child(path: Path, gps: Path, out: Path, codec: str) -> None:
+    """One conversion as ``evprep convert events`` runs it (the same two library calls), in a fresh process."""
+    from evprep.convert import convert
+    from evprep.sources.camera_files import open_camera_file
+
+    wall0, cpu0 = time.perf_counter(), time.process_time()
+    source = open_camera_file(path, gps=gps, gps_offset_s=0.0)
+    summary = convert(source, out, frames=False, overwrite=True, progress=False, source_files=[path, gps], codec=codec)
+    wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+    peak_mb = peak_rss_mb()
+    print(json.dumps({"wall": wall, "cpu": cpu, "peak_mb": peak_mb, "events": summary.events}))
+
+
+def convert_in_child(path: Path, gps: Path, out: Path, codec: str = "blosc-lz4") -> dict[str, float]:
+    proc = subprocess.run([sys.executable, __file__, "--child", str(path), str(gps), str(out), codec],
+                          capture_output=True,
+                          text=True, check=False, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    if proc.returncode != 0:
         raise SystemExit(f"convert failed: {proc.stdout}{proc.stderr}")
-    peak = float(proc.stderr.rsplit("PEAK", 1)[1].split()[0])
-    lines = proc.stdout.splitlines()
-    return wall, peak, f"{lines[1].strip()}; {lines[2].strip()}"
+    return json.loads(proc.stdout.splitlines()[-1])  # type: ignore[no-any-return]
 
 
 def main() -> None:
@@ -168,7 +186,11 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--out", type=Path, default=Path("/tmp/evprep-bench-events"))
     parser.add_argument("--keep", action="store_true", help="Keep the files (default: delete them at the end).")
+    parser.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.child:
+        child(Path(args.child[0]), Path(args.child[1]), Path(args.child[2]), args.child[3])
+        return
     args.out.mkdir(parents=True, exist_ok=True)
     base = sample_events(SAMPLE)
     print(f"base: {SAMPLE.name}, {len(base):,} real events, tiled to {args.events:,} (CSV {args.events // 10:,})",
@@ -179,14 +201,17 @@ def main() -> None:
     period_s = (int(base["t"][-1]) - int(base["t"][0]) + 1) / 1e6
     gps = args.out / "gps.csv"
     write_gps_csv(gps, 10 * args.events / len(base) * period_s)
-    for kind in ("aedat4", "evt3"):
-        for tag, path in (("1x", paths[kind]), ("10x", long_paths[kind])):
-            n = args.events * (10 if tag == "10x" else 1)
-            wall, peak, summary = convert_child(path, gps, args.out / f"{tag}-{kind}.h5")
-            print(f"convert events {kind:6s} {tag:>3s} ({path.stat().st_size / 1e6:7.1f} MB, {n:,} events): "
-                  f"{wall:5.1f} s wall, {n / wall / 1e6:5.1f} M events/s, peak RSS {peak:5.0f} MB  [{summary}]",
-                  flush=True)
-    print(f"(this process: peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB)")
+    runs = [(kind, tag, path, "blosc-lz4") for kind in ("aedat4", "evt3")
+            for tag, path in (("1x", paths[kind]), ("10x", long_paths[kind]))]
+    runs.append(("evt3", "10x", long_paths["evt3"], "none"))  # the codec's share of the cost
+    for kind, tag, path, codec in runs:
+        r = convert_in_child(path, gps, args.out / f"{tag}-{kind}.h5", codec)
+        n = int(r["events"])
+        print(f"convert events {kind:6s} {tag:>3s} {codec:9s} ({path.stat().st_size / 1e6:6.1f} MB, {n:,} events): "
+              f"{n / r['cpu'] / 1e6:5.1f} M events per CPU second ({r['cpu']:.1f} s CPU), "
+              f"{n / r['wall'] / 1e6:5.1f} M events/s wall ({r['wall']:.1f} s), peak RSS {r['peak_mb']:.0f} MB",
+              flush=True)
+    print(f"(this process: peak RSS {peak_rss_mb():.0f} MB)")
     if not args.keep:
         for path in args.out.iterdir():
             path.unlink()
