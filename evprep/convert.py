@@ -87,7 +87,7 @@ def convert(
     if hint is not None and (span_hint := hint()) is not None:
         # Refuse before the expensive pass when the source's index already shows the fixes miss the events
         # (with a margin, since index times are record times rather than event stamps).
-        _check_overlap(track.t, span_hint, where, margin_us=HINT_MARGIN_US)
+        _check_overlap(track.t, span_hint, where, margin_us=HINT_MARGIN_US, advice=_overlap_advice(source))
     guard = MonotonicGuard()
     with RecordingWriter(
         output, sensor_size=source.sensor_size, source_format=source.name, source_files=source_files,
@@ -102,7 +102,7 @@ def convert(
         span = writer.time_range
         if span is None:
             raise SourceError("the recording has no events", path=source_files[0] if source_files else None)
-        _check_overlap(track.t, span, where)
+        _check_overlap(track.t, span, where, advice=_overlap_advice(source))
         n_frames = 0
         if frames:
             fbar = tqdm(desc=f"frames {output.name}", unit="frame", disable=not progress, leave=False)
@@ -139,11 +139,17 @@ def convert(
     )
 
 
-def _check_overlap(pose_t: np.ndarray, span: tuple[int, int], where: Path | None, margin_us: int = 0) -> None:
+def _overlap_advice(source: Source) -> str:
+    """What to do about fixes that miss the events: the source's own words where it has options for it."""
+    return str(getattr(source, "overlap_advice", None) or "check the clocks or the position file")
+
+
+def _check_overlap(pose_t: np.ndarray, span: tuple[int, int], where: Path | None, margin_us: int = 0,
+                   advice: str = "check the clocks or the position file") -> None:
     if pose_t[-1] + margin_us < span[0] or pose_t[0] - margin_us > span[1]:
         raise SourceError(
             f"position fixes ({_fmt_range(pose_t[0], pose_t[-1])}) do not overlap the events "
-            f"({_fmt_range(*span)}); check the clocks or the position file",
+            f"({_fmt_range(*span)}); {advice}",
             path=where,
         )
 

@@ -371,6 +371,13 @@ class CameraFileSource:
             return None
         return (min(d.start_t for d in defs) + self.time_offset_us, max(d.end_t for d in defs) + self.time_offset_us)
 
+    @property
+    def overlap_advice(self) -> str:
+        """How to fix GPS times that miss the events (used in convert's refusal)."""
+        offset = self.gps_info.get("offset_us", 0) / 1e6
+        return (f"shift the GPS times with --gps-offset SECONDS (now {offset:+.6f} s) or the event times with "
+                "--time-offset SECONDS")
+
     # -- poses, frames, provenance --------------------------------------------------------------------
     def poses(self) -> PoseTrack:
         if self.pose_loader is None:

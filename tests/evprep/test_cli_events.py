@@ -103,7 +103,8 @@ def test_bad_input_messages(in_tmp):
     aedat, nmea = real_file(AEDAT4), real_file(NMEA)
     bad([aedat, "--gps", nmea],
         f"{aedat}: position fixes (2016-04-11 14:19:17.000 to 2016-04-11 14:25:16.000 UTC) do not overlap the events "
-        "(2020-11-16 14:38:13.718 to 2020-11-16 14:38:14.308 UTC); check the clocks or the position file", in_tmp)
+        "(2020-11-16 14:38:13.718 to 2020-11-16 14:38:14.308 UTC); shift the GPS times with --gps-offset SECONDS "
+        "(now +0.000000 s) or the event times with --time-offset SECONDS", in_tmp)
     raw = real_file("faery/evt2.raw")
     bad([raw, "--gps", nmea], f"{raw}: the Prophesee RAW EVT 2.0 file does not give the sensor size (camera plugin "
                               "hal_plugin_gen3_fx3); pass --width and --height", in_tmp)
