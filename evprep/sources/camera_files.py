@@ -39,7 +39,7 @@ EVT_VERSIONS = {"2.0": "evt2", "2.1": "evt2.1", "3.0": "evt3"}
 EVT_WORD_BYTES = {"evt2": 4, "evt2.1": 8, "evt3": 2}
 HEADER_SCAN_BYTES = 1 << 16
 #: Packets are gathered into chunks of about this many events: big enough for numpy, small enough that the
-#: arrays stay in cache and are not re-faulted from the OS each time (measured: ~10 % faster than 1 M).
+#: arrays stay in cache and are not re-faulted from the OS each time (measured: ~8 % faster than 1 M on EVT2).
 GATHER_EVENTS = 1 << 18
 KIND_NAMES = {
     "aedat4": "AEDAT 4.0", "evt2": "Prophesee RAW EVT 2.0", "evt2.1": "Prophesee RAW EVT 2.1",

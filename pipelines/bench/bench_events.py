@@ -7,7 +7,7 @@ repeated back to back in time until ``--events`` events, written in each format 
 (AEDAT4 LZ4, RAW EVT 2.0 and 3.0, Event Stream, CSV). Prints, measured in this run (one process):
 
 1. per format, M events per CPU second (best of ``--repeat``) of
-   * evprep's ``CameraFileSource.events()`` (faery's Rust decoders, packets gathered into 1 M-event chunks
+   * evprep's ``CameraFileSource.events()`` (faery's Rust decoders, packets gathered into 256 Ki-event chunks
      of the evprep dtypes, sensor bounds checked),
    * faery's own Python-level path (``faery.events_stream_from_file``: its ``Decoder`` class, packets as
      they come, the ES row flip in numpy),
