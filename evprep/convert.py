@@ -36,6 +36,7 @@ class ConvertSummary:
     seconds: float = 0.0
     event_span: tuple[int, int] | None = None  # absolute µs of the first and last event
     pose_span: tuple[int, int] | None = None  # absolute µs of the first and last position
+    report_overlap: bool = False  # print how much of the events the positions cover (GPS from a separate file)
 
     @property
     def overlap_s(self) -> float:
@@ -53,7 +54,7 @@ class ConvertSummary:
             f" ({self.crs}, {self.distance_m:,.0f} m)",
             f"  converted in {self.seconds:.1f} s ({rate:.1f} M events/s)",
         ]
-        if self.event_span is not None and self.pose_span is not None:
+        if self.report_overlap and self.event_span is not None and self.pose_span is not None:
             share = 100.0 * self.overlap_s / self.duration_s if self.duration_s > 0 else 100.0
             out.append(f"  positions {_fmt_range(*self.pose_span)} cover {self.overlap_s:,.3f} s of the events' "
                        f"{self.duration_s:,.3f} s ({share:.1f} %)")
@@ -72,6 +73,7 @@ def convert(
     progress: bool = True,
     source_files: list[Path] | None = None,
     extra_attrs: dict[str, Any] | None = None,
+    report_overlap: bool = False,
 ) -> ConvertSummary:
     """Stream ``source`` into a recording file at ``output`` (published atomically)."""
     started = time.perf_counter()
@@ -135,7 +137,7 @@ def convert(
         output=output, events=n_events, frames=n_frames, poses=len(track),
         duration_s=(span[1] - span[0]) / 1e6, distance_m=path_length(track), crs=track.crs,
         counts=counts, seconds=time.perf_counter() - started, event_span=span,
-        pose_span=(int(track.t[0]), int(track.t[-1])),
+        pose_span=(int(track.t[0]), int(track.t[-1])), report_overlap=report_overlap,
     )
 
 

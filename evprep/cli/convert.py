@@ -19,7 +19,7 @@ from evprep.cli.common import (
     overwrite_option,
     quiet_option,
 )
-from evprep.errors import ConfigError
+from evprep.errors import ConfigError, EvprepError
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -51,6 +51,9 @@ def convert_mvsec(
     from evprep.convert import convert as run_convert
     from evprep.sources.mvsec import open_mvsec
 
+    if data.is_dir() and (data / "metadata.yaml").exists():
+        raise EvprepError("is a ROS2 bag folder, not an MVSEC bag: convert it with 'evprep convert rosbag'",
+                          path=data)
     existing_file(data, ".bag or .hdf5 file")
     if gt is not None:
         existing_file(gt, ".bag or .hdf5 file")
@@ -147,7 +150,7 @@ def gps_options(f: F) -> F:
                           "clocks are absolute).")(f)
     f = click.option("--gps-topic", help="NavSatFix topic of a --gps bag (default: its only NavSatFix topic).")(f)
     return click.option("--gps", type=click.Path(path_type=Path),
-                        help="GPS file: NMEA, GPX, ROS1 bag with sensor_msgs/NavSatFix, or CSV time,lat,lon[,alt] "
+                        help="GPS file: NMEA, GPX, ROS1/ROS2 bag with sensor_msgs/NavSatFix, or CSV time,lat,lon[,alt] "
                              "(detected from the bytes).")(f)
 
 
@@ -189,7 +192,7 @@ def convert_h5(file: Path, output: Path, poses: Path | None, gps: Path | None, g
                                                       offset_s=gps_offset, topic=gps_topic)
         files = [file] + [p for p in (poses, gps) if p is not None]
         summary = run_convert(source, output, frames=frames, codec=compression, overwrite=overwrite,
-                              progress=not quiet, source_files=files)
+                              progress=not quiet, source_files=files, report_overlap=gps is not None)
     finally:
         source.close()
     _echo_summary(summary)
@@ -220,7 +223,7 @@ def convert_events(file: Path, output: Path, gps: Path | None, gps_topic: str | 
                               time_offset_s=time_offset, sensor_size=size)
     files = [file] + ([gps] if gps else [])
     summary = run_convert(source, output, frames=False, codec=compression, overwrite=overwrite,
-                          progress=not quiet, source_files=files)
+                          progress=not quiet, source_files=files, report_overlap=True)
     _echo_summary(summary)
     w, h = source.sensor_size
     click.echo(f"  {KIND_NAMES[source.kind]}, sensor {w}x{h} (from the {source.sensor_size_source}), "
@@ -230,4 +233,45 @@ def convert_events(file: Path, output: Path, gps: Path | None, gps_topic: str | 
     click.echo(f"  GPS {info['kind'].upper()}{' ' + info['topic'] if info['topic'] else ''}: {info['alignment']}")
 
 
-__all__ = ["convert_brisbane", "convert_ddd17", "convert_events", "convert_h5", "gps_options"]
+@click.command("rosbag")
+@click.argument("bag", type=click.Path(path_type=Path))
+@output_option("Recording file to write (.h5).")
+@click.option("--events-topic",
+              help="Default: the bag's one dvs_msgs/EventArray or event_camera_msgs/EventPacket topic.")
+@click.option("--gps-topic", help="Default: the GPS bag's one sensor_msgs/NavSatFix topic.")
+@click.option("--gps-bag", type=click.Path(path_type=Path), help="Bag with the NavSatFix GPS (default: BAG).")
+@click.option("--gps-offset", type=float, default=0.0, show_default=True, metavar="SECONDS",
+              help="Seconds added to the GPS times (to put them on the events' clock).")
+@click.option("--width", type=int, help="Sensor width (default: the messages' width field).")
+@click.option("--height", type=int, help="Sensor height (default: the messages' height field).")
+@compression_option
+@overwrite_option
+@quiet_option
+def convert_rosbag(bag: Path, output: Path, events_topic: str | None, gps_topic: str | None, gps_bag: Path | None,
+                   gps_offset: float, width: int | None, height: int | None, compression: str, overwrite: bool,
+                   quiet: bool) -> None:
+    """Convert a ROS1/ROS2 event bag (dvs_msgs, event_camera_msgs evt3/libcaer/mono) with NavSatFix GPS."""
+    from evprep.convert import convert as run_convert
+    from evprep.sources.eventbag import RosbagSource
+
+    if (width is None) != (height is None):
+        raise ConfigError("give --width and --height together")
+    if width is not None and height is not None and (width <= 0 or height <= 0):
+        raise ConfigError(f"--width and --height must be positive, got {width}x{height}")
+    size = (width, height) if width is not None and height is not None else None
+    source = RosbagSource(bag, events_topic=events_topic, gps_bag=gps_bag, gps_topic=gps_topic,
+                          gps_offset_us=round(gps_offset * 1e6), sensor_size=size, progress=not quiet)
+    try:
+        files = [bag] + ([gps_bag] if gps_bag else [])
+        summary = run_convert(source, output, frames=False, codec=compression, overwrite=overwrite,
+                              progress=not quiet, source_files=files)
+        info = source.describe()
+    finally:
+        source.close()
+    _echo_summary(summary)
+    click.echo(f"  {info['events_topic']} ({info['events_type']}, {info['encoding']}), sensor "
+               f"{info['sensor_size'][0]}x{info['sensor_size'][1]}, {info['event_messages']:,} messages")
+    click.echo(f"  GPS {info['gps_topic']} of {info['gps_bag']}, offset {gps_offset:+.3f} s; clock: {info['clock']}")
+
+
+__all__ = ["convert_brisbane", "convert_ddd17", "convert_events", "convert_h5", "convert_rosbag", "gps_options"]

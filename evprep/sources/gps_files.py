@@ -28,7 +28,6 @@ import datetime as dt
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -79,7 +78,7 @@ def detect_gps_kind(path: Path) -> str:
     if head.startswith(b"#ROSBAG"):
         return "bag"
     if head.startswith((b"SQLite format 3\0", b"\x89MCAP")):
-        raise FormatError("a ROS2 bag storage file: give the bag's folder (with metadata.yaml)", path=path)
+        return "bag2"  # a ROS2 storage file (.db3, .mcap) given without its folder
     text = head.lstrip(b"\xef\xbb\xbf \t\r\n")
     if text.startswith(b"<") and b"<gpx" in head:
         return "gpx"
@@ -105,7 +104,7 @@ def read_gps_file(path: Path, *, topic: str | None = None) -> GpsFile:
     if kind == "gpx":
         return _read_gpx(path)
     if kind in ("bag", "bag2"):
-        return _read_navsatfix_bag(path, topic, ros2=kind == "bag2")
+        return _read_navsatfix_bag(path, topic)
     return _read_csv(path)
 
 
@@ -155,11 +154,12 @@ def _utc_us(stamp: dt.datetime) -> int:
     return int(stamp.timestamp()) * 1_000_000 + stamp.microsecond
 
 
-def _read_navsatfix_bag(path: Path, topic: str | None, *, ros2: bool = False) -> GpsFile:
-    from evprep.sources.rosbag import available_topics, navsatfix_track, open_bag
+def _read_navsatfix_bag(path: Path, topic: str | None) -> GpsFile:
+    from evprep.sources.eventbag import bag_read_errors, open_any_bag
+    from evprep.sources.rosbag import available_topics, navsatfix_track
     from evprep.sources.rosmsgs import NAVSATFIX, ros1_name
 
-    reader, decode = _open_ros2(path) if ros2 else (open_bag(path), None)
+    reader, ros2 = open_any_bag(path)
     try:
         topics = sorted({c.topic for c in reader.connections if c.msgtype == NAVSATFIX})
         if topic is None:
@@ -175,24 +175,11 @@ def _read_navsatfix_bag(path: Path, topic: str | None, *, ros2: bool = False) ->
                               path=path)
         conns = [c for c in reader.connections if c.topic == topic]
         counts: dict[str, int] = {}
-        track = navsatfix_track(reader, path, conns, topic, counts, decode)
+        with bag_read_errors(path):
+            track = navsatfix_track(reader, conns, path, topic, counts, ros2=ros2)
     finally:
         reader.close()
     return GpsFile(path, "bag2" if ros2 else "bag", track, True, counts, topic=topic)
-
-
-def _open_ros2(path: Path) -> tuple[Any, Callable[[bytes, str], Any]]:
-    """A ROS2 bag folder (sqlite3 or mcap storage) and the CDR decoder of the ROS2 message types."""
-    from rosbags.rosbag2 import Reader
-    from rosbags.typesys import Stores, get_typestore
-
-    reader = Reader(path)
-    try:
-        reader.open()
-    except Exception as err:  # rosbags raises several kinds for damaged metadata or storage
-        raise FormatError(f"not a readable ROS2 bag ({err})", path=path) from err
-    store = get_typestore(Stores.ROS2_HUMBLE)
-    return reader, store.deserialize_cdr
 
 
 def _read_csv(path: Path) -> GpsFile:

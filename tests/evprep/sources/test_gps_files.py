@@ -143,5 +143,5 @@ def test_ros2_navsatfix_bag_folder(tmp_path):
     ref = read_gps_file(real_file(BAG))
     assert gps.kind == "bag2" and gps.topic == "/gnss/fix"
     assert np.array_equal(gps.track.t, ref.track.t) and np.array_equal(gps.track.lat, ref.track.lat)
-    with pytest.raises(FormatError, match=r"a ROS2 bag storage file: give the bag's folder"):
-        read_gps_file(next(folder.glob("*.db3")))
+    storage = read_gps_file(next(folder.glob("*.db3")))  # the storage file alone reads the same
+    assert storage.kind == "bag2" and np.array_equal(storage.track.t, ref.track.t)
