@@ -168,3 +168,24 @@ def test_csv_events_out_of_order_and_outside_the_sensor_follow_the_project_rules
     assert lines[4] == "  skipped or repaired: chunks_reordered 1, events_out_of_bounds 1"
     assert lines[5] == "  CSV text, sensor 8x6 (from the options), relative times"
     assert lines[6] == "  GPS CSV: --gps-offset +0.000000 s"
+
+
+@pytest.mark.parametrize(("name", "count", "size"), [
+    ("faery/evt2.raw", 521_252, ["--width", "640", "--height", "480"]),
+    ("expelliarmus/evt2_sample.raw", 539_481, ["--width", "640", "--height", "480"]),
+    ("faery/dvs.es", 473_225, []),
+])
+def test_every_real_camera_file_converts_with_the_real_navsatfix_bag(in_tmp, name, count, size):
+    from evprep.sources.gps_files import read_gps_file
+
+    bag = real_file("rosbags/rl_test1.bag")
+    first_fix_us = int(read_gps_file(bag).track.t[0])
+    first_event_us = int(next(CameraFileSource(real_file(name), sensor_size=(640, 480)).events()).t[0])
+    offset_s = (first_event_us - 1_000_000 - first_fix_us) / 1e6  # the drive starts 1 s before the events
+    code, out = run("convert", "events", real_file(name), "--gps", bag, "--gps-offset", offset_s, *size, "-o",
+                    "out.h5", "-q")
+    assert code == 0, out
+    assert out.splitlines()[1].startswith(f"  events {count:,} over ")
+    assert out.splitlines()[-1] == f"  GPS BAG /fix: --gps-offset {offset_s:+.6f} s"
+    with open_recording("out.h5") as rec:
+        assert rec.n_events == count and len(rec.poses()) == 989
