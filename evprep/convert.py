@@ -34,6 +34,17 @@ class ConvertSummary:
     crs: str
     counts: dict[str, int] = field(default_factory=dict)
     seconds: float = 0.0
+    event_span: tuple[int, int] | None = None  # absolute µs of the first and last event
+    pose_span: tuple[int, int] | None = None  # absolute µs of the first and last position
+    report_overlap: bool = False  # print how much of the events the positions cover (GPS from a separate file)
+
+    @property
+    def overlap_s(self) -> float:
+        """Seconds of the events' time range that the positions cover."""
+        if self.event_span is None or self.pose_span is None:
+            return 0.0
+        lo, hi = max(self.event_span[0], self.pose_span[0]), min(self.event_span[1], self.pose_span[1])
+        return max(0, hi - lo) / 1e6
 
     def lines(self) -> list[str]:
         rate = self.events / self.seconds / 1e6 if self.seconds > 0 else float("nan")
@@ -43,6 +54,10 @@ class ConvertSummary:
             f" ({self.crs}, {self.distance_m:,.0f} m)",
             f"  converted in {self.seconds:.1f} s ({rate:.1f} M events/s)",
         ]
+        if self.report_overlap and self.event_span is not None and self.pose_span is not None:
+            share = 100.0 * self.overlap_s / self.duration_s if self.duration_s > 0 else 100.0
+            out.append(f"  positions {_fmt_range(*self.pose_span)} cover {self.overlap_s:,.3f} s of the events' "
+                       f"{self.duration_s:,.3f} s ({share:.1f} %)")
         if skipped := format_counts(self.counts):
             out.append("  skipped or repaired: " + skipped)
         return out
@@ -58,6 +73,7 @@ def convert(
     progress: bool = True,
     source_files: list[Path] | None = None,
     extra_attrs: dict[str, Any] | None = None,
+    report_overlap: bool = False,
 ) -> ConvertSummary:
     """Stream ``source`` into a recording file at ``output`` (published atomically)."""
     started = time.perf_counter()
@@ -73,7 +89,7 @@ def convert(
     if hint is not None and (span_hint := hint()) is not None:
         # Refuse before the expensive pass when the source's index already shows the fixes miss the events
         # (with a margin, since index times are record times rather than event stamps).
-        _check_overlap(track.t, span_hint, where, margin_us=HINT_MARGIN_US)
+        _check_overlap(track.t, span_hint, where, margin_us=HINT_MARGIN_US, advice=_overlap_advice(source))
     guard = MonotonicGuard()
     with RecordingWriter(
         output, sensor_size=source.sensor_size, source_format=source.name, source_files=source_files,
@@ -88,7 +104,7 @@ def convert(
         span = writer.time_range
         if span is None:
             raise SourceError("the recording has no events", path=source_files[0] if source_files else None)
-        _check_overlap(track.t, span, where)
+        _check_overlap(track.t, span, where, advice=_overlap_advice(source))
         n_frames = 0
         if frames:
             fbar = tqdm(desc=f"frames {output.name}", unit="frame", disable=not progress, leave=False)
@@ -120,15 +136,22 @@ def convert(
     return ConvertSummary(
         output=output, events=n_events, frames=n_frames, poses=len(track),
         duration_s=(span[1] - span[0]) / 1e6, distance_m=path_length(track), crs=track.crs,
-        counts=counts, seconds=time.perf_counter() - started,
+        counts=counts, seconds=time.perf_counter() - started, event_span=span,
+        pose_span=(int(track.t[0]), int(track.t[-1])), report_overlap=report_overlap,
     )
 
 
-def _check_overlap(pose_t: np.ndarray, span: tuple[int, int], where: Path | None, margin_us: int = 0) -> None:
+def _overlap_advice(source: Source) -> str:
+    """What to do about fixes that miss the events: the source's own words where it has options for it."""
+    return str(getattr(source, "overlap_advice", None) or "check the clocks or the position file")
+
+
+def _check_overlap(pose_t: np.ndarray, span: tuple[int, int], where: Path | None, margin_us: int = 0,
+                   advice: str = "check the clocks or the position file") -> None:
     if pose_t[-1] + margin_us < span[0] or pose_t[0] - margin_us > span[1]:
         raise SourceError(
             f"position fixes ({_fmt_range(pose_t[0], pose_t[-1])}) do not overlap the events "
-            f"({_fmt_range(*span)}); check the clocks or the position file",
+            f"({_fmt_range(*span)}); {advice}",
             path=where,
         )
 
