@@ -21,6 +21,15 @@ Deliberate differences from v2e (documented in docs/emulator.md):
   Monte-Carlo estimate, and its ε is clamped to 1 (v2e leaves it unclamped, which diverges for ε > 2).
 * Shot noise is drawn by thinning when it is rare (the same per-pixel Bernoulli probabilities as v2e, but
   without one uniform number per pixel per frame).
+
+Numerics follow v2e's (torch) dtypes exactly, so that the noise-free model gives v2e's events one for one:
+v2e turns each frame into a float64 tensor, so the intensity factor (I + 20)/275 is float64 and promotes
+the low-passed photoreceptor state, the memorised brightness and their difference to float64; the lin-log
+value is float32 (v2e rounds it to 8 decimals in float64, then casts). With the low-pass off (cutoff 0)
+v2e passes the float32 lin-log frame through, and the whole state stays float32. Crossings are counted
+by floor division (``np.floor_divide``, the fmod-based rule torch's ``rounding_mode="floor"`` uses, not
+``floor(D/θ)``), a uniform threshold is the double scalar in that division, and the credit n·θ is a
+float32 product, as torch computes int32 × threshold.
 """
 
 from __future__ import annotations
@@ -30,6 +39,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from evprep.emulator import kernels
 from evprep.emulator.params import (
     LINLOG_THRESHOLD_DN,
     MIN_THRESHOLD,
@@ -46,6 +56,18 @@ _SPARSE_SHOT_LIMIT = 0.05
 #: Photoreceptor-noise fit (Graca & Delbruck 2021, as used by v2e): log10(θ / v_n) as a cubic in x.
 _PRNOISE_FIT = (-0.0026, -0.036, -0.1949, 0.321)
 _PRNOISE_THRESHOLD_SAMPLES = 300
+BACKENDS = ("auto", "numpy", "numba")
+
+
+def resolve_backend(backend: str) -> str:
+    """``"auto"`` → ``"numba"`` when numba is installed, else ``"numpy"``; an explicit choice is checked."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if backend == "auto":
+        return "numba" if kernels.HAVE_NUMBA else "numpy"
+    if backend == "numba" and not kernels.HAVE_NUMBA:
+        raise ValueError("backend 'numba' needs the numba package (pip install event-vpr-toolkit[fast])")
+    return backend
 
 
 def lin_log(intensity: np.ndarray | float) -> np.ndarray:
@@ -66,7 +88,8 @@ def inverse_lin_log(value: np.ndarray) -> np.ndarray:
 _DN = np.arange(256, dtype=np.float64)
 #: For uint8 frames both per-pixel inputs of the model are table look-ups (exactly the computed values).
 _LINLOG_LUT = lin_log(_DN)
-_INTENSITY_LUT = ((_DN + PHOTORECEPTOR_INTENSITY_OFFSET_DN) / PHOTORECEPTOR_INTENSITY_SCALE_DN).astype(np.float32)
+#: (I + 20)/275 in float64, as v2e computes it on its float64 frame tensor.
+_INTENSITY_LUT = (_DN + PHOTORECEPTOR_INTENSITY_OFFSET_DN) / PHOTORECEPTOR_INTENSITY_SCALE_DN
 
 
 @dataclass
@@ -97,16 +120,21 @@ class DvsEmulator:
 
     ``step(frame, t_us)`` returns the events of the interval since the previous frame as an
     :class:`~evprep.events.EventChunk` (absolute µs, p 1 = ON, time-ordered). The first frame only
-    initialises the state and returns no events. The same seed and input give the same events.
+    initialises the state and returns no events. The same seed, input and backend give the same events.
+
+    ``backend``: ``"numpy"``, ``"numba"`` (compiled kernels, needs the optional ``numba`` package) or
+    ``"auto"`` (numba when it is installed). Both give the same event set and the same state bit for bit;
+    only the (random) order of the events within one sub-step differs between them.
     """
 
-    def __init__(self, params: DvsParams, width: int, height: int, seed: int = 0) -> None:
+    def __init__(self, params: DvsParams, width: int, height: int, seed: int = 0, backend: str = "auto") -> None:
         if width <= 0 or height <= 0:
             raise ValueError(f"sensor size must be positive, got {width}x{height}")
         self.params = params
         self.width = int(width)
         self.height = int(height)
         self.seed = int(seed)
+        self.backend = resolve_backend(backend)
         self.stats = EmulatorStats()
         # Two streams: the model's random draws (thresholds, leak, noise) and the event-order tie-breaks, so
         # that an implementation with another ordering scheme can reproduce the model's draws exactly.
@@ -117,11 +145,19 @@ class DvsEmulator:
         self._t_prev: int | None = None
         self._origin = 0
         self._lp_tau_s = 1.0 / (2.0 * math.pi * params.cutoff_hz) if params.cutoff_hz > 0 else 0.0
-        self._photoreceptor: np.ndarray = np.empty(0, np.float32)
-        self._memorised: np.ndarray = np.empty(0, np.float32)
+        # v2e's state dtype: float64 once the float64 intensity factor enters the low-pass, else float32.
+        self._dtype = np.dtype(np.float64 if params.cutoff_hz > 0 else np.float32)
+        self._photoreceptor: np.ndarray = np.empty(0, self._dtype)
+        self._memorised: np.ndarray = np.empty(0, self._dtype)
         self._noise: np.ndarray | None = None
-        self._x_prev: np.ndarray = np.empty(0, np.float32)
+        self._x_prev: np.ndarray = np.empty(0, self._dtype)
         self._last_event_us: np.ndarray = np.empty(0, np.float64)
+        # Thresholds as they enter the crossing test and the division (a uniform one is a double scalar in
+        # v2e; with the state in float32 torch casts it to float32) ...
+        self._theta_on_cmp: np.ndarray | np.floating = self._dtype.type(params.pos_thres)
+        self._theta_off_cmp: np.ndarray | np.floating = self._dtype.type(params.neg_thres)
+        self._neg_theta_off_cmp: np.ndarray | np.floating = -self._theta_off_cmp
+        # ... and as they enter the float32 products n·θ and the leak.
         self._theta_on: np.ndarray | np.float32 = np.float32(params.pos_thres)
         self._theta_off: np.ndarray | np.float32 = np.float32(params.neg_thres)
         self._rho_on: np.ndarray | np.float32 = np.float32(1.0)
@@ -130,6 +166,9 @@ class DvsEmulator:
         self._noise_amplitude = 0.0
         self._jitter_pool: np.ndarray = np.empty(0, np.float32)
         self._xy_tables: tuple[np.ndarray, np.ndarray] | None = None
+        self._kernel_buffers: tuple[np.ndarray, ...] | None = None
+        self._kernel_theta_cmp: tuple[np.ndarray, np.ndarray] = (np.empty(0), np.empty(0))
+        self._kernel_theta: tuple[np.ndarray, np.ndarray] = (np.empty(0, np.float32), np.empty(0, np.float32))
 
     # -- state ----------------------------------------------------------------------------------
     @property
@@ -138,7 +177,7 @@ class DvsEmulator:
 
     @property
     def thresholds(self) -> tuple[np.ndarray, np.ndarray]:
-        """The frozen per-pixel ON and OFF thresholds as (H, W) arrays (after the first frame)."""
+        """The frozen per-pixel ON and OFF thresholds as (H, W) float32 arrays (after the first frame)."""
         shape = (self.height, self.width)
         return (np.broadcast_to(self._theta_on, (self._n,)).reshape(shape),
                 np.broadcast_to(self._theta_off, (self._n,)).reshape(shape))
@@ -151,35 +190,46 @@ class DvsEmulator:
     def photoreceptor(self) -> np.ndarray:
         return self._photoreceptor.reshape(self.height, self.width)
 
+    @property
+    def uses_compiled_kernels(self) -> bool:
+        """Whether frames go through the numba kernels (v2e timing, low-pass on, no photoreceptor noise)."""
+        p = self.params
+        return self.backend == "numba" and p.timing == "v2e" and p.cutoff_hz > 0 and not p.photoreceptor_noise
+
     # -- input conditioning ---------------------------------------------------------------------
     def _inputs(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Lin-log brightness and the low-pass intensity factor (I + 20)/275, both flat float32."""
+        """Lin-log brightness (flat float32) and the low-pass intensity factor (I + 20)/275 (flat float64)."""
         frame = np.asarray(frame)
         if frame.shape != (self.height, self.width):
             raise ValueError(f"frame must be ({self.height}, {self.width}) grey, got {frame.shape}")
         if frame.dtype == np.uint8:
             flat = frame.reshape(-1)
             return np.take(_LINLOG_LUT, flat), np.take(_INTENSITY_LUT, flat)
-        dn = frame.astype(np.float32, copy=False).reshape(-1)
+        # v2e makes a float64 tensor of the frame; float32 input converts exactly.
+        dn = frame.astype(np.float64, copy=False).reshape(-1)
         if not np.isfinite(dn).all():
             raise ValueError("frame has non-finite values")
-        intensity = (dn + np.float32(PHOTORECEPTOR_INTENSITY_OFFSET_DN)) / np.float32(PHOTORECEPTOR_INTENSITY_SCALE_DN)
-        return lin_log(dn), intensity.astype(np.float32, copy=False)
+        intensity = (dn + PHOTORECEPTOR_INTENSITY_OFFSET_DN) / PHOTORECEPTOR_INTENSITY_SCALE_DN
+        return lin_log(dn), intensity
 
     def _initialise(self, brightness: np.ndarray, t_us: int) -> None:
         p = self.params
         rng = self._rng
-        self._photoreceptor = brightness.copy()
-        self._memorised = brightness.copy()
-        self._x_prev = brightness.copy()
+        self._photoreceptor = brightness.astype(self._dtype)
+        self._memorised = self._photoreceptor.copy()
+        self._x_prev = self._photoreceptor.copy()
         if p.sigma_thres > 0:
             on = rng.normal(p.pos_thres, p.sigma_thres, self._n)
             off = rng.normal(p.neg_thres, p.sigma_thres, self._n)
             self._theta_on = np.maximum(on, MIN_THRESHOLD).astype(np.float32)
             self._theta_off = np.maximum(off, MIN_THRESHOLD).astype(np.float32)
+            self._theta_on_cmp, self._theta_off_cmp = self._theta_on, self._theta_off
         else:
             self._theta_on = np.float32(max(p.pos_thres, MIN_THRESHOLD))
             self._theta_off = np.float32(max(p.neg_thres, MIN_THRESHOLD))
+            self._theta_on_cmp = self._dtype.type(max(p.pos_thres, MIN_THRESHOLD))
+            self._theta_off_cmp = self._dtype.type(max(p.neg_thres, MIN_THRESHOLD))
+        self._neg_theta_off_cmp = -self._theta_off_cmp
         # Low-threshold pixels are noisier: shot-noise prefactor nominal/actual threshold.
         self._rho_on = (np.float32(p.pos_thres) / self._theta_on).astype(np.float32)
         self._rho_off = (np.float32(p.neg_thres) / self._theta_off).astype(np.float32)
@@ -211,65 +261,14 @@ class DvsEmulator:
         if t_us <= self._t_prev:
             raise ValueError(f"frame time {t_us} µs is not after the previous frame ({self._t_prev} µs)")
         p = self.params
-        rng = self._rng
         t_prev = self._t_prev
         dt_us = t_us - t_prev
         dt_s = dt_us * 1e-6
         self.stats.frames += 1
-
-        # 1. Photoreceptor low-pass; the time constant shortens with intensity.
-        if p.cutoff_hz > 0:
-            eps = intensity * np.float32(dt_s / self._lp_tau_s)
-            if float(eps.max()) > 0.3:
-                self.stats.frames_lowpass_eps_over_0_3 += 1
-            np.minimum(eps, np.float32(1.0), out=eps)
-            self._photoreceptor = (np.float32(1.0) - eps) * self._photoreceptor + eps * brightness
+        if self.uses_compiled_kernels:
+            chunk = self._compiled_step(brightness, intensity, t_prev, dt_us, dt_s)
         else:
-            self._photoreceptor = brightness.copy()
-        x_new = self._photoreceptor
-        # 2. Photoreceptor noise (replaces shot noise): low-passed white noise added to the difference.
-        if self._noise is not None:
-            eps_n = min(dt_s / self._lp_tau_s, 1.0)
-            gain = math.sqrt((2.0 - eps_n) / eps_n)
-            white = rng.standard_normal(self._n, dtype=np.float32) * np.float32(gain * self._noise_amplitude)
-            self._noise = np.float32(1.0 - eps_n) * self._noise + np.float32(eps_n) * white
-            x_new = x_new + self._noise
-        # 4. Leak: the memorised brightness drifts down by one ON threshold every 1/rate seconds.
-        if p.leak_rate_hz > 0:
-            rate = self._leak_scale * np.float32(p.leak_rate_hz)
-            if p.leak_jitter_fraction > 0:
-                jitter = self._jitter_normals()
-                rate = rate * (np.float32(1.0) - np.float32(p.leak_jitter_fraction) * jitter)
-            self._memorised = self._memorised - np.float32(dt_s) * rate * self._theta_on
-        # 5.–6. Threshold crossings per pixel (ON and OFF exclude each other: D has one sign).
-        diff = x_new - self._memorised
-        on_ratio = diff / self._theta_on
-        off_ratio = -diff / self._theta_off
-        on_idx = np.flatnonzero(on_ratio >= 1.0)
-        off_idx = np.flatnonzero(off_ratio >= 1.0)
-        n_on = np.floor(on_ratio[on_idx]).astype(np.int64)
-        n_off = np.floor(off_ratio[off_idx]).astype(np.int64)
-        pix = np.concatenate([on_idx, off_idx])
-        counts = np.concatenate([n_on, n_off])
-        polarity = np.concatenate([np.ones(len(on_idx), np.uint8), np.zeros(len(off_idx), np.uint8)])
-        if len(counts) and int(counts.max()) > 100:
-            self.stats.frames_count_over_100 += 1
-
-        if p.timing == "esim":
-            chunk, kept = self._esim_events(pix, counts, polarity, diff, x_new, t_prev, dt_us)
-        else:
-            chunk, kept = self._grid_events(pix, counts, polarity, t_prev, dt_us)
-        self._x_prev = x_new
-        # 9. Credit the kept events to the memorised brightness; the remainder stays in D.
-        if len(pix):
-            k_on, k_off = kept[: len(on_idx)], kept[len(on_idx):]
-            theta_on = self._theta_on[on_idx] if isinstance(self._theta_on, np.ndarray) else self._theta_on
-            theta_off = self._theta_off[off_idx] if isinstance(self._theta_off, np.ndarray) else self._theta_off
-            self._memorised[on_idx] += k_on.astype(np.float32) * theta_on
-            self._memorised[off_idx] -= k_off.astype(np.float32) * theta_off
-            self.stats.on_events += int(k_on.sum())
-            self.stats.off_events += int(k_off.sum())
-            self.stats.refractory_suppressed += int(counts.sum() - kept.sum())
+            chunk = self._numpy_step(brightness, intensity, t_prev, dt_us, dt_s)
         # 10. Shot noise, stamped at the frame time, last in the frame.
         if p.shot_noise_rate_hz > 0 and self._noise is None:
             shot = self._shot_noise(intensity, dt_s, t_us)
@@ -277,6 +276,133 @@ class DvsEmulator:
                 chunk = EventChunk.concatenate([chunk, shot])
         self._t_prev = t_us
         return chunk
+
+    def _numpy_step(self, brightness: np.ndarray, intensity: np.ndarray, t_prev: int, dt_us: int,
+                    dt_s: float) -> EventChunk:
+        """Steps 1–9 of the model with numpy (every configuration)."""
+        x_new = self._update_photoreceptor(brightness, intensity, dt_s)
+        self._apply_leak(dt_s)
+        # 5.–6. Threshold crossings per pixel (ON and OFF exclude each other: D has one sign).
+        diff = x_new - self._memorised
+        pix, counts, polarity, n_on = self._crossings(diff)
+        if len(counts) and int(counts.max()) > 100:
+            self.stats.frames_count_over_100 += 1
+        if self.params.timing == "esim":
+            chunk, kept = self._esim_events(pix, counts, polarity, diff, x_new, t_prev, dt_us)
+        else:
+            chunk, kept = self._grid_events(pix, counts, polarity, t_prev, dt_us)
+        self._x_prev = x_new
+        # 9. Credit the kept events to the memorised brightness; the remainder stays in D.
+        if len(pix):
+            self._credit(pix[:n_on], kept[:n_on], pix[n_on:], kept[n_on:])
+            self.stats.refractory_suppressed += int(counts.sum() - kept.sum())
+        return chunk
+
+    def _update_photoreceptor(self, brightness: np.ndarray, intensity: np.ndarray, dt_s: float) -> np.ndarray:
+        """Steps 1–2: the intensity-dependent low-pass and the photoreceptor noise; returns P (+ N)."""
+        p = self.params
+        if p.cutoff_hz > 0:
+            # ε = min(1, a·Δt/τ); P ← (1 − ε)·P + ε·L, in v2e's operation order (float64).
+            eps = intensity * (dt_s / self._lp_tau_s)
+            if float(eps.max()) > 0.3:
+                self.stats.frames_lowpass_eps_over_0_3 += 1
+            if float(eps.min()) >= 1.0:
+                # ε = 1 everywhere: (1 − 1)·P + 1·L is exactly L (a 30 fps video at the 300 Hz default).
+                self._photoreceptor = brightness.astype(np.float64)
+            else:
+                np.minimum(eps, 1.0, out=eps)
+                keep = np.subtract(1.0, eps)
+                keep *= self._photoreceptor
+                eps *= brightness
+                keep += eps
+                self._photoreceptor = keep
+        else:
+            self._photoreceptor = brightness.copy()
+        x_new = self._photoreceptor
+        if self._noise is not None:
+            # Low-passed white noise (float32 in v2e), added to the difference, never memorised.
+            eps_n = min(dt_s / self._lp_tau_s, 1.0)
+            gain = math.sqrt((2.0 - eps_n) / eps_n)
+            white = self._rng.standard_normal(self._n, dtype=np.float32) * np.float32(gain * self._noise_amplitude)
+            self._noise = np.float32(1.0 - eps_n) * self._noise + np.float32(eps_n) * white
+            x_new = x_new + self._noise
+        return x_new
+
+    def _apply_leak(self, dt_s: float) -> None:
+        """Step 4: the memorised brightness drifts down by one ON threshold every 1/rate seconds."""
+        if self.params.leak_rate_hz > 0:
+            self._memorised = self._memorised - self._leak_decrement(dt_s)
+
+    def _leak_decrement(self, dt_s: float) -> np.ndarray:
+        """Δt·R·mᵢ·(1 − j·ζ)·θ⁺ as a float32 array, computed in float32 as torch does."""
+        p = self.params
+        rate = self._leak_scale * np.float32(p.leak_rate_hz)
+        if p.leak_jitter_fraction > 0:
+            rate = rate * (np.float32(1.0) - np.float32(p.leak_jitter_fraction) * self._jitter_normals())
+        return np.float32(dt_s) * rate * self._theta_on
+
+    def _compiled_step(self, brightness: np.ndarray, intensity: np.ndarray, t_prev: int, dt_us: int,
+                       dt_s: float) -> EventChunk:
+        """Steps 1–9 with the numba kernels (v2e timing, float64 state); the same state as :meth:`_numpy_step`."""
+        p = self.params
+        if self._kernel_buffers is None:
+            self._kernel_buffers = tuple(np.empty(self._n, np.int64) for _ in range(4))
+            self._kernel_theta_cmp = (np.atleast_1d(np.asarray(self._theta_on_cmp, np.float64)),
+                                      np.atleast_1d(np.asarray(self._theta_off_cmp, np.float64)))
+            self._kernel_theta = (np.atleast_1d(self._theta_on), np.atleast_1d(self._theta_off))
+        on_pix, on_count, off_pix, off_count = self._kernel_buffers
+        leak = self._leak_decrement(dt_s) if p.leak_rate_hz > 0 else np.empty(0, np.float32)
+        n_on, n_off, eps_max, count_max = kernels.pixel_pass(
+            brightness, intensity, self._photoreceptor, self._memorised, dt_s / self._lp_tau_s, leak,
+            *self._kernel_theta_cmp, on_pix, on_count, off_pix, off_count)
+        if eps_max > 0.3:
+            self.stats.frames_lowpass_eps_over_0_3 += 1
+        if count_max > 100:
+            self.stats.frames_count_over_100 += 1
+        if n_on + n_off == 0:
+            return EventChunk.empty()
+        substeps = max(count_max, 1)
+        self.stats.max_substeps = max(self.stats.max_substeps, substeps)
+        times = t_prev + (np.arange(substeps + 1, dtype=np.int64) * dt_us) // substeps
+        seed = int(self._order_rng.integers(0, 2**32 - 1))
+        x, y, t, pol, kept_on, kept_off = kernels.grid_events(
+            on_pix, on_count, n_on, off_pix, off_count, n_off, substeps, times, self._last_event_us,
+            p.refractory_period_s * 1e6, dt_us / substeps, float(t_prev - self._origin), self._memorised,
+            *self._kernel_theta, self.width, seed)
+        self.stats.on_events += kept_on
+        self.stats.off_events += kept_off
+        crossings = int(on_count[:n_on].sum()) + int(off_count[:n_off].sum())
+        self.stats.refractory_suppressed += crossings - kept_on - kept_off
+        return EventChunk(x, y, t, pol)
+
+    def _crossings(self, diff: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        """Pixels with ⌊D/θ⁺⌋ ≥ 1 (ON, raster order), then ⌊−D/θ⁻⌋ ≥ 1 (OFF), with counts and polarity.
+
+        ⌊D/θ⌋ ≥ 1 exactly when D ≥ θ, so a comparison finds the pixels and the floor division runs on them
+        only. Returns (pixels, counts, polarity, number of ON pixels).
+        """
+        on_mask = diff >= self._theta_on_cmp
+        off_mask = diff <= self._neg_theta_off_cmp
+        on_idx = np.flatnonzero(on_mask)
+        off_idx = np.flatnonzero(off_mask)
+        th_on = self._theta_on_cmp[on_idx] if isinstance(self._theta_on_cmp, np.ndarray) else self._theta_on_cmp
+        th_off = self._theta_off_cmp[off_idx] if isinstance(self._theta_off_cmp, np.ndarray) else self._theta_off_cmp
+        n_on = np.floor_divide(diff[on_idx], th_on).astype(np.int64)
+        n_off = np.floor_divide(-diff[off_idx], th_off).astype(np.int64)
+        pix = np.concatenate([on_idx, off_idx])
+        counts = np.concatenate([n_on, n_off])
+        polarity = np.zeros(len(pix), np.uint8)
+        polarity[: len(on_idx)] = 1
+        return pix, counts, polarity, len(on_idx)
+
+    def _credit(self, on_pix: np.ndarray, on_kept: np.ndarray, off_pix: np.ndarray, off_kept: np.ndarray) -> None:
+        """Step 9: B += n̂⁺·θ⁺ − n̂⁻·θ⁻, each product in float32 as torch's int32 × threshold."""
+        theta_on = self._theta_on[on_pix] if isinstance(self._theta_on, np.ndarray) else self._theta_on
+        theta_off = self._theta_off[off_pix] if isinstance(self._theta_off, np.ndarray) else self._theta_off
+        self._memorised[on_pix] += on_kept.astype(np.float32) * theta_on
+        self._memorised[off_pix] -= off_kept.astype(np.float32) * theta_off
+        self.stats.on_events += int(on_kept.sum())
+        self.stats.off_events += int(off_kept.sum())
 
     def _jitter_normals(self) -> np.ndarray:
         offset = int(self._rng.integers(0, len(self._jitter_pool) - self._n + 1))

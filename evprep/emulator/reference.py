@@ -1,9 +1,12 @@
 """A straightforward per-sub-step implementation of the event generation, the way v2e does it.
 
-:class:`LoopDvsEmulator` shares everything with :class:`~evprep.emulator.pixel.DvsEmulator` except the step
-that turns counts into events: it walks the sub-steps m = 1..M in Python, builds full-frame masks of the
-pixels still firing, applies the refractory test pixel by pixel at each sub-step, and shuffles each
-sub-step's block. It is the oracle of the closed-form implementation in the tests and the baseline of
+:class:`LoopDvsEmulator` shares the random draws (thresholds, leak, shot noise) with
+:class:`~evprep.emulator.pixel.DvsEmulator` and writes the rest as v2e does, in v2e's dtypes and operation
+order: the low-pass (1 − ε)·P + ε·L on every pixel, with no shortcut; full-frame counts
+⌊relu(±D)/θ⌋ by floor division; full-frame credits B += n̂⁺·θ⁺ then B −= n̂⁻·θ⁻ with float32 products;
+and a Python loop over the sub-steps m = 1..M with full-frame masks of the pixels still firing, the
+refractory test pixel by pixel at each sub-step, and a shuffle of each sub-step's block. It is the oracle
+of the closed-form implementation (and of its compiled kernels) in the tests and the baseline of
 pipelines/bench/bench_emulator.py — not meant for production use (it is O(M · pixels) per frame).
 """
 
@@ -11,12 +14,47 @@ from __future__ import annotations
 
 import numpy as np
 
+from evprep.emulator.params import DvsParams
 from evprep.emulator.pixel import DvsEmulator
 from evprep.events import EventChunk
 
 
 class LoopDvsEmulator(DvsEmulator):
-    """The same model, with v2e's Python loop over sub-steps (global time grid only)."""
+    """The same model, with v2e's full-frame arithmetic and Python loop over sub-steps (global grid only)."""
+
+    def __init__(self, params: DvsParams, width: int, height: int, seed: int = 0) -> None:
+        super().__init__(params, width, height, seed, backend="numpy")
+
+    def _update_photoreceptor(self, brightness: np.ndarray, intensity: np.ndarray, dt_s: float) -> np.ndarray:
+        if self.params.cutoff_hz <= 0 or self._noise is not None:
+            return super()._update_photoreceptor(brightness, intensity, dt_s)
+        eps = intensity * (dt_s / self._lp_tau_s)
+        if float(eps.max()) > 0.3:
+            self.stats.frames_lowpass_eps_over_0_3 += 1
+        eps = np.minimum(eps, 1.0)
+        self._photoreceptor = (1.0 - eps) * self._photoreceptor + eps * brightness
+        return self._photoreceptor
+
+    def _crossings(self, diff: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        n_on = np.floor_divide(np.maximum(diff, 0), self._theta_on_cmp).astype(np.int32)
+        n_off = np.floor_divide(np.maximum(-diff, 0), self._theta_off_cmp).astype(np.int32)
+        on_idx = np.flatnonzero(n_on)
+        off_idx = np.flatnonzero(n_off)
+        pix = np.concatenate([on_idx, off_idx])
+        counts = np.concatenate([n_on[on_idx], n_off[off_idx]]).astype(np.int64)
+        polarity = np.concatenate([np.ones(len(on_idx), np.uint8), np.zeros(len(off_idx), np.uint8)])
+        return pix, counts, polarity, len(on_idx)
+
+    def _credit(self, on_pix: np.ndarray, on_kept: np.ndarray, off_pix: np.ndarray, off_kept: np.ndarray) -> None:
+        final_on = np.zeros(self._n, np.int32)
+        final_off = np.zeros(self._n, np.int32)
+        final_on[on_pix] = on_kept
+        final_off[off_pix] = off_kept
+        # int32 × threshold is a float32 product in torch, added to (subtracted from) the float64 state.
+        self._memorised += final_on.astype(np.float32) * self._theta_on
+        self._memorised -= final_off.astype(np.float32) * self._theta_off
+        self.stats.on_events += int(on_kept.sum())
+        self.stats.off_events += int(off_kept.sum())
 
     def _grid_events(
         self, pix: np.ndarray, counts: np.ndarray, polarity: np.ndarray, t_prev: int, dt_us: int

@@ -93,13 +93,14 @@ def test_esim_timing_gives_each_crossing_its_interpolated_time() -> None:
     base = np.full((1, 3), 50.0, np.float32)
     em.step(base, T0)
     frame = base.copy()
-    frame[0, 0] = 50.0 * math.exp(1.0)  # 5 crossings at 0.2, 0.4, …, 1.0 of ΔL = 1.0
-    frame[0, 1] = 50.0 * math.exp(0.5)  # 2 crossings at 0.4 and 0.8 of ΔL = 0.5
+    # Not exactly 1.0 and 0.5: ⌊1.0/0.2⌋ is 4 or 5 by a float32 rounding (floor division, as v2e counts).
+    frame[0, 0] = 50.0 * math.exp(1.01)  # 5 crossings at 0.2/1.01, 0.4/1.01, …, 1.0/1.01 of the interval
+    frame[0, 1] = 50.0 * math.exp(0.51)  # 2 crossings at 0.2/0.51 and 0.4/0.51
     chunk = em.step(frame, T0 + 10_000)
     t0 = sorted(chunk.t[chunk.x == 0].tolist())
     t1 = sorted(chunk.t[chunk.x == 1].tolist())
-    assert [t - T0 for t in t0] == pytest.approx([2000, 4000, 6000, 8000, 10_000], abs=1)
-    assert [t - T0 for t in t1] == pytest.approx([4000, 8000], abs=1)
+    assert [t - T0 for t in t0] == pytest.approx([j * 0.2 / 1.01 * 10_000 for j in range(1, 6)], abs=1)
+    assert [t - T0 for t in t1] == pytest.approx([j * 0.2 / 0.51 * 10_000 for j in (1, 2)], abs=1)
     assert chunk.is_time_ordered()
 
 

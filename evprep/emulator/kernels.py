@@ -1,0 +1,228 @@
+"""Optional compiled kernels (numba) for the emulator's per-frame work; numpy does the same without them.
+
+Two loops replace about thirty numpy passes per frame:
+
+* :func:`pixel_pass` — one pass over the pixels: the low-pass update, the leak decrement, the difference
+  D = P − B and the crossing counts ⌊D/θ⌋ by floor division, collecting the ON and the OFF pixels in
+  raster order. The arithmetic is the numpy path's, operation for operation, in the same dtypes (no
+  fast-math, so no contraction into fused multiply-adds), and gives the same state bit for bit.
+* :func:`grid_events` — the refractory thinning in closed form, v2e's global sub-step grid and the
+  crediting of the kept events, writing the events directly into their sub-step's block with an
+  inside-out Fisher–Yates shuffle: a uniformly random order inside each sub-step, as v2e's per-sub-step
+  ``randperm``, in O(events) without a sort. The order comes from numba's own generator, seeded per frame
+  from the emulator's order stream, so it is reproducible but not the numpy path's order.
+
+``numba`` is an optional dependency (``pip install event-vpr-toolkit[fast]``); without it
+:data:`HAVE_NUMBA` is False and the emulator uses numpy.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+try:  # pragma: no cover - which branch runs depends on the installation
+    import numba
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover
+    numba = None
+    HAVE_NUMBA = False
+
+
+def _jit(func: Callable[..., Any]) -> Callable[..., Any]:
+    if not HAVE_NUMBA:
+        return func
+    return numba.njit(cache=True, nogil=True)(func)
+
+
+@_jit
+def floor_divide(a: float, b: float) -> float:
+    """numpy's (and torch's) float floor division for a ≥ 0, b > 0: fmod first, then round the quotient."""
+    mod = np.fmod(a, b)
+    div = (a - mod) / b
+    if div == 0.0:
+        return 0.0
+    floordiv = math.floor(div)
+    if div - floordiv > 0.5:
+        floordiv += 1.0
+    return floordiv
+
+
+@_jit
+def pixel_pass(
+    brightness: np.ndarray, intensity: np.ndarray, photoreceptor: np.ndarray, memorised: np.ndarray,
+    dt_over_tau: float, leak_decrement: np.ndarray, theta_on: np.ndarray, theta_off: np.ndarray,
+    on_pix: np.ndarray, on_count: np.ndarray, off_pix: np.ndarray, off_count: np.ndarray,
+) -> tuple[int, int, float, int]:
+    """Low-pass, leak, difference and counts for every pixel (float64 state, float32 lin-log input).
+
+    ``leak_decrement`` is empty without leak; ``theta_on/off`` hold one value (uniform, the double
+    scalar) or one per pixel (float32 values as float64). Fills the ON and OFF pixel lists and returns
+    (number of ON pixels, number of OFF pixels, largest ε before clamping, largest count).
+    """
+    n = photoreceptor.shape[0]
+    leak = leak_decrement.shape[0] > 0
+    per_pixel_on = theta_on.shape[0] > 1
+    per_pixel_off = theta_off.shape[0] > 1
+    n_on = 0
+    n_off = 0
+    eps_max = 0.0
+    count_max = 0
+    for i in range(n):
+        eps = intensity[i] * dt_over_tau
+        if eps > eps_max:
+            eps_max = eps
+        if eps > 1.0:
+            eps = 1.0
+        p = (1.0 - eps) * photoreceptor[i] + eps * np.float64(brightness[i])
+        photoreceptor[i] = p
+        b = memorised[i]
+        if leak:
+            b = b - np.float64(leak_decrement[i])
+            memorised[i] = b
+        d = p - b
+        th_on = theta_on[i] if per_pixel_on else theta_on[0]
+        th_off = theta_off[i] if per_pixel_off else theta_off[0]
+        if d >= th_on:
+            c = int(floor_divide(d, th_on))
+            on_pix[n_on] = i
+            on_count[n_on] = c
+            n_on += 1
+            count_max = max(count_max, c)
+        elif -d >= th_off:
+            c = int(floor_divide(-d, th_off))
+            off_pix[n_off] = i
+            off_count[n_off] = c
+            n_off += 1
+            count_max = max(count_max, c)
+    return n_on, n_off, eps_max, count_max
+
+
+@_jit
+def _first_exceeding(limit: float, step: float) -> int:
+    """Smallest integer m with m·step > limit, on the float predicate itself (as pixel.first_exceeding)."""
+    m = int(math.floor(limit / step)) + 1
+    if (m - 1) * step > limit:
+        m -= 1
+    if m * step <= limit:
+        m += 1
+    return m
+
+
+@_jit
+def _kept_events(
+    pix: np.ndarray, counts: np.ndarray, n: int, last_event_us: np.ndarray, refractory_us: float,
+    step_us: float, t_prev_rel: float, first: np.ndarray, kept: np.ndarray,
+) -> tuple[int, int]:
+    """Refractory thinning of one polarity's pixels: first kept sub-step and number kept, per pixel."""
+    total = 0
+    stride = 1
+    if refractory_us > step_us:
+        stride = _first_exceeding(refractory_us, step_us)
+    for k in range(n):
+        i = pix[k]
+        c = counts[k]
+        if refractory_us > step_us:
+            m1 = max(_first_exceeding(last_event_us[i] + refractory_us - t_prev_rel, step_us), 1)
+            kk = (c - m1) // stride + 1 if m1 <= c else 0
+            if kk > 0:
+                last_event_us[i] = t_prev_rel + (m1 + (kk - 1) * stride) * step_us
+        else:
+            m1 = 1
+            kk = c
+            if refractory_us > 0:
+                last_event_us[i] = t_prev_rel + c * step_us
+        first[k] = m1
+        kept[k] = kk
+        total += kk
+    return total, stride
+
+
+@_jit
+def grid_events(
+    on_pix: np.ndarray, on_count: np.ndarray, n_on: int, off_pix: np.ndarray, off_count: np.ndarray,
+    n_off: int, substeps: int, times: np.ndarray, last_event_us: np.ndarray, refractory_us: float,
+    step_us: float, t_prev_rel: float, memorised: np.ndarray, theta_on: np.ndarray, theta_off: np.ndarray,
+    width: int, seed: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, int]:
+    """Events of one frame on the global sub-step grid, each sub-step's block in random order.
+
+    ``theta_on/off`` are the float32 thresholds (one value or one per pixel) for the credit B += n̂·θ.
+    Returns (x, y, t, p, ON events kept, OFF events kept).
+    """
+    first_on = np.empty(n_on, np.int64)
+    kept_on = np.empty(n_on, np.int64)
+    first_off = np.empty(n_off, np.int64)
+    kept_off = np.empty(n_off, np.int64)
+    total_on, stride = _kept_events(on_pix, on_count, n_on, last_event_us, refractory_us, step_us, t_prev_rel,
+                                    first_on, kept_on)
+    total_off, _ = _kept_events(off_pix, off_count, n_off, last_event_us, refractory_us, step_us, t_prev_rel,
+                                first_off, kept_off)
+    # Block boundaries: events per sub-step, then their prefix sums.
+    start = np.zeros(substeps + 2, np.int64)
+    for k in range(n_on):
+        for j in range(kept_on[k]):
+            start[first_on[k] + j * stride + 1] += 1
+    for k in range(n_off):
+        for j in range(kept_off[k]):
+            start[first_off[k] + j * stride + 1] += 1
+    for m in range(1, substeps + 2):
+        start[m] += start[m - 1]
+    total = total_on + total_off
+    code = np.empty(total, np.int64)  # pixel · 2 + polarity
+    fill = np.zeros(substeps + 1, np.int64)
+    np.random.seed(seed)
+    for pol in range(2):
+        n = n_on if pol == 0 else n_off
+        pix = on_pix if pol == 0 else off_pix
+        first = first_on if pol == 0 else first_off
+        kept = kept_on if pol == 0 else kept_off
+        value = 1 if pol == 0 else 0
+        for k in range(n):
+            c = pix[k] * 2 + value
+            for j in range(kept[k]):
+                m = first[k] + j * stride
+                # Inside-out Fisher–Yates: a uniform permutation of the block's raster (ON, then OFF) order.
+                pos = fill[m]
+                r = int(np.random.random() * (pos + 1))
+                base = start[m]
+                code[base + pos] = code[base + r]
+                code[base + r] = c
+                fill[m] = pos + 1
+    _credit(on_pix, kept_on, n_on, memorised, theta_on, 1.0)
+    _credit(off_pix, kept_off, n_off, memorised, theta_off, -1.0)
+    x = np.empty(total, np.uint16)
+    y = np.empty(total, np.uint16)
+    t = np.empty(total, np.int64)
+    p = np.empty(total, np.uint8)
+    for m in range(1, substeps + 1):
+        tm = times[m]
+        for e in range(start[m], start[m + 1]):
+            c = code[e]
+            i = c >> 1
+            x[e] = i % width
+            y[e] = i // width
+            t[e] = tm
+            p[e] = c & 1
+    return x, y, t, p, total_on, total_off
+
+
+@_jit
+def _credit(pix: np.ndarray, kept: np.ndarray, n: int, memorised: np.ndarray, theta: np.ndarray,
+            sign: float) -> None:
+    """B ± float32(n̂)·θ (a float32 product, as torch's int32 × threshold), for the pixels that fired."""
+    per_pixel = theta.shape[0] > 1
+    for k in range(n):
+        if kept[k] == 0:
+            continue
+        i = pix[k]
+        th = theta[i] if per_pixel else theta[0]
+        credit = np.float32(kept[k]) * th
+        if sign > 0:
+            memorised[i] = memorised[i] + np.float64(credit)
+        else:
+            memorised[i] = memorised[i] - np.float64(credit)
