@@ -9,8 +9,8 @@ Two loops replace about thirty numpy passes per frame:
 * :func:`grid_events` — the refractory thinning in closed form, v2e's global sub-step grid and the
   crediting of the kept events, writing the events directly into their sub-step's block with an
   inside-out Fisher–Yates shuffle: a uniformly random order inside each sub-step, as v2e's per-sub-step
-  ``randperm``, in O(events) without a sort. The order comes from numba's own generator, seeded per frame
-  from the emulator's order stream, so it is reproducible but not the numpy path's order.
+  ``randperm``, in O(events) without a sort. The order comes from an inline splitmix64 stream seeded per
+  frame from the emulator's order stream, so it is reproducible but not the numpy path's order.
 
 ``numba`` is an optional dependency (``pip install event-vpr-toolkit[fast]``); without it
 :data:`HAVE_NUMBA` is False and the emulator uses numpy.
@@ -53,6 +53,21 @@ def floor_divide(a: float, b: float) -> float:
 
 
 @_jit
+def crossing_count(a: float, b: float) -> int:
+    """⌊a/b⌋ exactly as :func:`floor_divide`, with the slow fmod only where the rounded quotient is integral.
+
+    Floor division gives ⌊a/b⌋ of the exact quotient. Rounding is monotone and integers are representable,
+    so a rounded quotient that is not an integer lies strictly between the same two integers as the exact
+    one; only an integral rounded quotient can be off by one.
+    """
+    q = a / b
+    f = math.floor(q)
+    if q != f:
+        return int(f)
+    return int(floor_divide(a, b))
+
+
+@_jit
 def pixel_pass(
     brightness: np.ndarray, intensity: np.ndarray, photoreceptor: np.ndarray, memorised: np.ndarray,
     dt_over_tau: float, leak_decrement: np.ndarray, theta_on: np.ndarray, theta_off: np.ndarray,
@@ -88,13 +103,13 @@ def pixel_pass(
         th_on = theta_on[i] if per_pixel_on else theta_on[0]
         th_off = theta_off[i] if per_pixel_off else theta_off[0]
         if d >= th_on:
-            c = int(floor_divide(d, th_on))
+            c = crossing_count(d, th_on)
             on_pix[n_on] = i
             on_count[n_on] = c
             n_on += 1
             count_max = max(count_max, c)
         elif -d >= th_off:
-            c = int(floor_divide(-d, th_off))
+            c = crossing_count(-d, th_off)
             off_pix[n_off] = i
             off_count[n_off] = c
             n_off += 1
@@ -162,53 +177,87 @@ def grid_events(
                                     first_on, kept_on)
     total_off, _ = _kept_events(off_pix, off_count, n_off, last_event_us, refractory_us, step_us, t_prev_rel,
                                 first_off, kept_off)
-    # Block boundaries: events per sub-step, then their prefix sums.
+    # Block boundaries. A pixel adds one event to sub-steps first, first + q, …: a +1/−1 pair in a
+    # difference array whose running sums go in steps of q gives every block's size in O(pixels + M).
+    size = np.zeros(substeps + stride + 1, np.int64)
+    _mark_substeps(first_on, kept_on, n_on, stride, size)
+    _mark_substeps(first_off, kept_off, n_off, stride, size)
     start = np.zeros(substeps + 2, np.int64)
-    for k in range(n_on):
-        for j in range(kept_on[k]):
-            start[first_on[k] + j * stride + 1] += 1
-    for k in range(n_off):
-        for j in range(kept_off[k]):
-            start[first_off[k] + j * stride + 1] += 1
-    for m in range(1, substeps + 2):
-        start[m] += start[m - 1]
+    for m in range(1, substeps + 1):
+        if m > stride:
+            size[m] += size[m - stride]
+        start[m + 1] = start[m] + size[m]
     total = total_on + total_off
-    code = np.empty(total, np.int64)  # pixel · 2 + polarity
-    fill = np.zeros(substeps + 1, np.int64)
-    np.random.seed(seed)
-    for pol in range(2):
-        n = n_on if pol == 0 else n_off
-        pix = on_pix if pol == 0 else off_pix
-        first = first_on if pol == 0 else first_off
-        kept = kept_on if pol == 0 else kept_off
-        value = 1 if pol == 0 else 0
-        for k in range(n):
-            c = pix[k] * 2 + value
-            for j in range(kept[k]):
-                m = first[k] + j * stride
-                # Inside-out Fisher–Yates: a uniform permutation of the block's raster (ON, then OFF) order.
-                pos = fill[m]
-                r = int(np.random.random() * (pos + 1))
-                base = start[m]
-                code[base + pos] = code[base + r]
-                code[base + r] = c
-                fill[m] = pos + 1
-    _credit(on_pix, kept_on, n_on, memorised, theta_on, 1.0)
-    _credit(off_pix, kept_off, n_off, memorised, theta_off, -1.0)
     x = np.empty(total, np.uint16)
     y = np.empty(total, np.uint16)
     t = np.empty(total, np.int64)
     p = np.empty(total, np.uint8)
+    fill = np.zeros(substeps + 1, np.int64)
+    state = np.uint64(seed)
+    state = _shuffle_in(on_pix, first_on, kept_on, n_on, stride, 1, width, start, fill, x, y, p, state)
+    state = _shuffle_in(off_pix, first_off, kept_off, n_off, stride, 0, width, start, fill, x, y, p, state)
     for m in range(1, substeps + 1):
-        tm = times[m]
-        for e in range(start[m], start[m + 1]):
-            c = code[e]
-            i = c >> 1
-            x[e] = i % width
-            y[e] = i // width
-            t[e] = tm
-            p[e] = c & 1
+        t[start[m]: start[m + 1]] = times[m]
+    _credit(on_pix, kept_on, n_on, memorised, theta_on, 1.0)
+    _credit(off_pix, kept_off, n_off, memorised, theta_off, -1.0)
     return x, y, t, p, total_on, total_off
+
+
+@_jit
+def _mark_substeps(first: np.ndarray, kept: np.ndarray, n: int, stride: int, size: np.ndarray) -> None:
+    """+1 at each pixel's first kept sub-step and −1 one stride after its last one."""
+    for k in range(n):
+        if kept[k] > 0:
+            size[first[k]] += 1
+            size[first[k] + kept[k] * stride] -= 1
+
+
+@_jit
+def _shuffle_in(
+    pix: np.ndarray, first: np.ndarray, kept: np.ndarray, n: int, stride: int, polarity: int, width: int,
+    start: np.ndarray, fill: np.ndarray, x: np.ndarray, y: np.ndarray, p: np.ndarray, state: np.uint64,
+) -> np.uint64:
+    """Puts each kept event into its sub-step's block by an inside-out Fisher–Yates step.
+
+    Inserting in raster order (ON pixels, then OFF pixels) and swapping each new element with a uniformly
+    chosen one of the block so far gives a uniform permutation of v2e's pre-shuffle block order.
+    """
+    for k in range(n):
+        row = pix[k] // width
+        col = pix[k] - row * width
+        for j in range(kept[k]):
+            m = first[k] + j * stride
+            pos = fill[m]
+            state, u = _uniform(state)
+            new = start[m] + pos
+            old = start[m] + int(u * (pos + 1))
+            x[new] = x[old]
+            y[new] = y[old]
+            p[new] = p[old]
+            x[old] = col
+            y[old] = row
+            p[old] = polarity
+            fill[m] = pos + 1
+    return state
+
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_MIX1 = np.uint64(0xBF58476D1CE4E5B9)
+_MIX2 = np.uint64(0x94D049BB133111EB)
+
+
+@_jit
+def _uniform(state: np.uint64) -> tuple[np.uint64, float]:
+    """splitmix64: the next state and a uniform double in [0, 1) from its top 53 bits.
+
+    Inline and about 4 ns, where numba's ``np.random.random`` costs ~100 ns a call (thread-local state).
+    """
+    state = state + _GOLDEN
+    z = state
+    z = (z ^ (z >> np.uint64(30))) * _MIX1
+    z = (z ^ (z >> np.uint64(27))) * _MIX2
+    z = z ^ (z >> np.uint64(31))
+    return state, np.float64(z >> np.uint64(11)) * (1.0 / 9007199254740992.0)
 
 
 @_jit

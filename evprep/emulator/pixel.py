@@ -162,6 +162,7 @@ class DvsEmulator:
         self._theta_off: np.ndarray | np.float32 = np.float32(params.neg_thres)
         self._rho_on: np.ndarray | np.float32 = np.float32(1.0)
         self._rho_off: np.ndarray | np.float32 = np.float32(1.0)
+        self._rho_sum_max = 2.0
         self._leak_scale: np.ndarray = np.empty(0, np.float32)
         self._noise_amplitude = 0.0
         self._jitter_pool: np.ndarray = np.empty(0, np.float32)
@@ -233,6 +234,7 @@ class DvsEmulator:
         # Low-threshold pixels are noisier: shot-noise prefactor nominal/actual threshold.
         self._rho_on = (np.float32(p.pos_thres) / self._theta_on).astype(np.float32)
         self._rho_off = (np.float32(p.neg_thres) / self._theta_off).astype(np.float32)
+        self._rho_sum_max = float(np.max(self._rho_on.astype(np.float64) + self._rho_off))
         # Frozen log-normal spread of the leak rates.
         z = rng.standard_normal(self._n)
         self._leak_scale = (10.0 ** (p.noise_rate_cov_decades * z)).astype(np.float32)
@@ -364,7 +366,7 @@ class DvsEmulator:
         substeps = max(count_max, 1)
         self.stats.max_substeps = max(self.stats.max_substeps, substeps)
         times = t_prev + (np.arange(substeps + 1, dtype=np.int64) * dt_us) // substeps
-        seed = int(self._order_rng.integers(0, 2**32 - 1))
+        seed = int(self._order_rng.integers(0, 2**63 - 1))
         x, y, t, pol, kept_on, kept_off = kernels.grid_events(
             on_pix, on_count, n_on, off_pix, off_count, n_off, substeps, times, self._last_event_us,
             p.refractory_period_s * 1e6, dt_us / substeps, float(t_prev - self._origin), self._memorised,
@@ -387,8 +389,8 @@ class DvsEmulator:
         off_idx = np.flatnonzero(off_mask)
         th_on = self._theta_on_cmp[on_idx] if isinstance(self._theta_on_cmp, np.ndarray) else self._theta_on_cmp
         th_off = self._theta_off_cmp[off_idx] if isinstance(self._theta_off_cmp, np.ndarray) else self._theta_off_cmp
-        n_on = np.floor_divide(diff[on_idx], th_on).astype(np.int64)
-        n_off = np.floor_divide(-diff[off_idx], th_off).astype(np.int64)
+        n_on = crossing_counts(diff[on_idx], th_on)
+        n_off = crossing_counts(-diff[off_idx], th_off)
         pix = np.concatenate([on_idx, off_idx])
         counts = np.concatenate([n_on, n_off])
         polarity = np.zeros(len(pix), np.uint8)
@@ -546,28 +548,30 @@ class DvsEmulator:
         rng = self._rng
         if p.shot_noise_rate_hz * dt_s > 1.0:
             self.stats.frames_shot_probability_over_1 += 1
-        base = np.float32(p.shot_noise_rate_hz / 2.0 * dt_s) * (
-            np.float32(1.0) - np.float32(1.0 - SHOT_NOISE_INTEN_FACTOR) * intensity)
-        p_on = base * self._rho_on
-        p_off = base * self._rho_off
-        p_any = p_on + p_off
-        p_max = float(p_any.max())
-        if p_max <= 0:
+        scale = p.shot_noise_rate_hz / 2.0 * dt_s
+        dim = 1.0 - SHOT_NOISE_INTEN_FACTOR  # q = scale·(1 − 0.75·a): largest at the darkest pixel
+        # An upper bound of qρ⁺ + qρ⁻ over the frame (a hair above it against rounding), without full-frame maps.
+        bound = scale * (1.0 - dim * float(intensity.min())) * self._rho_sum_max * (1.0 + 1e-9)
+        if bound <= 0:
             return EventChunk.empty()
-        if p_max < _SPARSE_SHOT_LIMIT:
-            # Thinning: each pixel is a candidate with probability p_max (binomial count, uniform subset),
-            # then kept with p_any/p_max and made ON with p_on/p_any — the same per-pixel probabilities.
-            k = int(rng.binomial(self._n, p_max))
+        if bound < _SPARSE_SHOT_LIMIT:
+            # Thinning: each pixel is a candidate with probability `bound` (binomial count, uniform subset),
+            # then kept with p_any/bound and made ON with p_on/p_any — the same per-pixel probabilities.
+            k = int(rng.binomial(self._n, bound))
             cand = np.sort(rng.choice(self._n, size=k, replace=False)) if k else np.empty(0, np.int64)
-            u = rng.random(k) * p_max
-            fire = u < p_any[cand]
-            on_mask = u < p_on[cand]
+            u = rng.random(k) * bound
+            q = scale * (1.0 - dim * intensity[cand])
+            p_on = q * (self._rho_on[cand] if isinstance(self._rho_on, np.ndarray) else self._rho_on)
+            p_any = p_on + q * (self._rho_off[cand] if isinstance(self._rho_off, np.ndarray) else self._rho_off)
+            fire = u < p_any
+            on_mask = u < p_on
             on_pix = cand[fire & on_mask]
             off_pix = cand[fire & ~on_mask]
         else:
+            q = scale * (1.0 - dim * intensity)
             u = rng.random(self._n, dtype=np.float32)
-            on_pix = np.flatnonzero(u > np.float32(1.0) - p_on)
-            off_pix = np.flatnonzero(u < p_off)
+            on_pix = np.flatnonzero(u > 1.0 - q * self._rho_on)
+            off_pix = np.flatnonzero(u < q * self._rho_off)
         self.stats.shot_on_events += len(on_pix)
         self.stats.shot_off_events += len(off_pix)
         noisy = np.concatenate([on_pix, off_pix])
@@ -577,6 +581,22 @@ class DvsEmulator:
         self._memorised[noisy] = self._photoreceptor[noisy]
         pol = np.concatenate([np.ones(len(on_pix), np.uint8), np.zeros(len(off_pix), np.uint8)])
         return EventChunk.from_arrays(noisy % self.width, noisy // self.width, np.full(len(noisy), t_us), pol)
+
+
+def crossing_counts(excess: np.ndarray, theta: np.ndarray | np.floating) -> np.ndarray:
+    """``np.floor_divide(excess, theta)`` as int64, with the slow fmod-based division only where needed.
+
+    Floor division gives ⌊D/θ⌋ of the exact quotient (v2e's count). A rounded quotient D/θ that is not an
+    integer lies strictly between the same two integers as the exact one (rounding is monotone, integers
+    are representable), so only the pixels whose rounded quotient is integral need the exact division.
+    """
+    quotient = excess / theta
+    counts = np.floor(quotient)
+    exact = np.flatnonzero(counts == quotient)
+    if len(exact):
+        th = theta[exact] if isinstance(theta, np.ndarray) else theta
+        counts[exact] = np.floor_divide(excess[exact], th)
+    return counts.astype(np.int64)
 
 
 def first_exceeding(limit: np.ndarray, step: float) -> np.ndarray:
