@@ -16,6 +16,7 @@ from evprep.emulator import (
     Interpolator,
     default_params,
     emulate,
+    kernels,
     lin_log,
     params_from_preset,
     prepare_frame,
@@ -46,15 +47,18 @@ def sorted_keys(chunk: EventChunk) -> np.ndarray:
     params_from_preset("noisy", refractory_period_s=0.0007),
     DvsParams(sigma_thres=0.0, cutoff_hz=0.0, refractory_period_s=0.0),
 ], ids=["cli-defaults", "long-refractory", "noisy", "ideal"])
-def test_closed_form_matches_the_per_substep_loop(params: DvsParams) -> None:
+@pytest.mark.parametrize("backend", [
+    "numpy", pytest.param("numba", marks=pytest.mark.skipif(not kernels.HAVE_NUMBA, reason="no numba"))])
+def test_closed_form_matches_the_per_substep_loop(params: DvsParams, backend: str) -> None:
     frames = texture_frames(25, speed=4.0)
-    fast = DvsEmulator(params, 96, 48, seed=9)
+    fast = DvsEmulator(params, 96, 48, seed=9, backend=backend)
     loop = LoopDvsEmulator(params, 96, 48, seed=9)
     total = 0
     for k, frame in enumerate(frames):
         t = T0 + k * 3000
         a, b = fast.step(frame, t), loop.step(frame, t)
         assert np.array_equal(sorted_keys(a), sorted_keys(b)), f"frame {k}"
+        assert np.array_equal(fast.memorised_brightness, loop.memorised_brightness), f"frame {k}"
         total += len(a)
     assert total > 1000
     assert fast.stats == loop.stats
