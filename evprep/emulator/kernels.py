@@ -162,17 +162,16 @@ def grid_events(
     on_pix: np.ndarray, on_count: np.ndarray, n_on: int, off_pix: np.ndarray, off_count: np.ndarray,
     n_off: int, substeps: int, times: np.ndarray, last_event_us: np.ndarray, refractory_us: float,
     step_us: float, t_prev_rel: float, memorised: np.ndarray, theta_on: np.ndarray, theta_off: np.ndarray,
-    width: int, seed: int,
+    width: int, seed: int, first_on: np.ndarray, kept_on: np.ndarray, first_off: np.ndarray,
+    kept_off: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, int]:
     """Events of one frame on the global sub-step grid, each sub-step's block in random order.
 
     ``theta_on/off`` are the float32 thresholds (one value or one per pixel) for the credit B += n̂·θ.
+    ``first_*``/``kept_*`` are scratch buffers (one entry per pixel at least), reused from frame to frame
+    so that no fresh memory is touched per frame but the events themselves.
     Returns (x, y, t, p, ON events kept, OFF events kept).
     """
-    first_on = np.empty(n_on, np.int64)
-    kept_on = np.empty(n_on, np.int64)
-    first_off = np.empty(n_off, np.int64)
-    kept_off = np.empty(n_off, np.int64)
     total_on, stride = _kept_events(on_pix, on_count, n_on, last_event_us, refractory_us, step_us, t_prev_rel,
                                     first_on, kept_on)
     total_off, _ = _kept_events(off_pix, off_count, n_off, last_event_us, refractory_us, step_us, t_prev_rel,

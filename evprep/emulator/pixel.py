@@ -348,11 +348,11 @@ class DvsEmulator:
         """Steps 1–9 with the numba kernels (v2e timing, float64 state); the same state as :meth:`_numpy_step`."""
         p = self.params
         if self._kernel_buffers is None:
-            self._kernel_buffers = tuple(np.empty(self._n, np.int64) for _ in range(4))
+            self._kernel_buffers = tuple(np.empty(self._n, np.int64) for _ in range(8))
             self._kernel_theta_cmp = (np.atleast_1d(np.asarray(self._theta_on_cmp, np.float64)),
                                       np.atleast_1d(np.asarray(self._theta_off_cmp, np.float64)))
             self._kernel_theta = (np.atleast_1d(self._theta_on), np.atleast_1d(self._theta_off))
-        on_pix, on_count, off_pix, off_count = self._kernel_buffers
+        on_pix, on_count, off_pix, off_count = self._kernel_buffers[:4]
         leak = self._leak_decrement(dt_s) if p.leak_rate_hz > 0 else np.empty(0, np.float32)
         n_on, n_off, eps_max, count_max = kernels.pixel_pass(
             brightness, intensity, self._photoreceptor, self._memorised, dt_s / self._lp_tau_s, leak,
@@ -370,7 +370,7 @@ class DvsEmulator:
         x, y, t, pol, kept_on, kept_off = kernels.grid_events(
             on_pix, on_count, n_on, off_pix, off_count, n_off, substeps, times, self._last_event_us,
             p.refractory_period_s * 1e6, dt_us / substeps, float(t_prev - self._origin), self._memorised,
-            *self._kernel_theta, self.width, seed)
+            *self._kernel_theta, self.width, seed, *self._kernel_buffers[4:])
         self.stats.on_events += kept_on
         self.stats.off_events += kept_off
         crossings = int(on_count[:n_on].sum()) + int(off_count[:n_off].sum())
