@@ -69,17 +69,20 @@ def crossing_count(a: float, b: float) -> int:
 
 @_jit
 def pixel_pass(
-    brightness: np.ndarray, intensity: np.ndarray, photoreceptor: np.ndarray, memorised: np.ndarray,
+    dn: np.ndarray, brightness: np.ndarray, intensity: np.ndarray, photoreceptor: np.ndarray, memorised: np.ndarray,
     dt_over_tau: float, leak_decrement: np.ndarray, theta_on: np.ndarray, theta_off: np.ndarray,
     on_pix: np.ndarray, on_count: np.ndarray, off_pix: np.ndarray, off_count: np.ndarray,
 ) -> tuple[int, int, float, int]:
     """Low-pass, leak, difference and counts for every pixel (float64 state, float32 lin-log input).
 
+    With a uint8 frame ``dn`` (flat), ``brightness`` and ``intensity`` are its 256-entry look-up tables and
+    are read per pixel here (no full-frame maps); with ``dn`` empty they are the per-pixel maps.
     ``leak_decrement`` is empty without leak; ``theta_on/off`` hold one value (uniform, the double
     scalar) or one per pixel (float32 values as float64). Fills the ON and OFF pixel lists and returns
     (number of ON pixels, number of OFF pixels, largest ε before clamping, largest count).
     """
     n = photoreceptor.shape[0]
+    lookup = dn.shape[0] > 0
     leak = leak_decrement.shape[0] > 0
     per_pixel_on = theta_on.shape[0] > 1
     per_pixel_off = theta_off.shape[0] > 1
@@ -88,12 +91,13 @@ def pixel_pass(
     eps_max = 0.0
     count_max = 0
     for i in range(n):
-        eps = intensity[i] * dt_over_tau
+        j = dn[i] if lookup else i
+        eps = intensity[j] * dt_over_tau
         if eps > eps_max:
             eps_max = eps
         if eps > 1.0:
             eps = 1.0
-        p = (1.0 - eps) * photoreceptor[i] + eps * np.float64(brightness[i])
+        p = (1.0 - eps) * photoreceptor[i] + eps * np.float64(brightness[j])
         photoreceptor[i] = p
         b = memorised[i]
         if leak:

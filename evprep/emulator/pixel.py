@@ -92,6 +92,27 @@ _LINLOG_LUT = lin_log(_DN)
 _INTENSITY_LUT = (_DN + PHOTORECEPTOR_INTENSITY_OFFSET_DN) / PHOTORECEPTOR_INTENSITY_SCALE_DN
 
 
+_NO_DN = np.empty(0, np.uint8)
+
+
+class _Uint8Intensity:
+    """(I + 20)/275 of a flat uint8 frame, looked up only where needed (its minimum, a few pixels)."""
+
+    table = _INTENSITY_LUT
+
+    def __init__(self, dn: np.ndarray) -> None:
+        self.dn = dn
+
+    def min(self) -> float:
+        return float(self.table[int(self.dn.min())])
+
+    def __getitem__(self, index: np.ndarray) -> np.ndarray:
+        return np.take(self.table, self.dn[index])
+
+    def __array__(self, dtype: np.dtype | None = None, copy: bool | None = None) -> np.ndarray:
+        return np.take(self.table, self.dn).astype(dtype or np.float64, copy=False)
+
+
 @dataclass
 class EmulatorStats:
     """Counters of one emulator run (they go into the recording's counts and the CLI summary)."""
@@ -255,7 +276,16 @@ class DvsEmulator:
     def step(self, frame: np.ndarray, t_us: int) -> EventChunk:
         """Advance the model to the frame at ``t_us`` (absolute µs) and return the events since the last one."""
         t_us = int(t_us)
-        brightness, intensity = self._inputs(frame)
+        frame = np.asarray(frame)
+        if self.uses_compiled_kernels and self._t_prev is not None and frame.dtype == np.uint8:
+            # The kernel reads the look-up tables per pixel: no full-frame lin-log or intensity maps.
+            if frame.shape != (self.height, self.width):
+                raise ValueError(f"frame must be ({self.height}, {self.width}) grey, got {frame.shape}")
+            dn = frame.reshape(-1)
+            brightness, intensity = _LINLOG_LUT, _Uint8Intensity(dn)
+        else:
+            dn = _NO_DN
+            brightness, intensity = self._inputs(frame)
         if self._t_prev is None:
             self._initialise(brightness, t_us)
             self.stats.frames += 1
@@ -268,7 +298,7 @@ class DvsEmulator:
         dt_s = dt_us * 1e-6
         self.stats.frames += 1
         if self.uses_compiled_kernels:
-            chunk = self._compiled_step(brightness, intensity, t_prev, dt_us, dt_s)
+            chunk = self._compiled_step(dn, brightness, intensity, t_prev, dt_us, dt_s)
         else:
             chunk = self._numpy_step(brightness, intensity, t_prev, dt_us, dt_s)
         # 10. Shot noise, stamped at the frame time, last in the frame.
@@ -343,8 +373,8 @@ class DvsEmulator:
             rate = rate * (np.float32(1.0) - np.float32(p.leak_jitter_fraction) * self._jitter_normals())
         return np.float32(dt_s) * rate * self._theta_on
 
-    def _compiled_step(self, brightness: np.ndarray, intensity: np.ndarray, t_prev: int, dt_us: int,
-                       dt_s: float) -> EventChunk:
+    def _compiled_step(self, dn: np.ndarray, brightness: np.ndarray, intensity: np.ndarray | _Uint8Intensity,
+                       t_prev: int, dt_us: int, dt_s: float) -> EventChunk:
         """Steps 1–9 with the numba kernels (v2e timing, float64 state); the same state as :meth:`_numpy_step`."""
         p = self.params
         if self._kernel_buffers is None:
@@ -355,7 +385,8 @@ class DvsEmulator:
         on_pix, on_count, off_pix, off_count = self._kernel_buffers[:4]
         leak = self._leak_decrement(dt_s) if p.leak_rate_hz > 0 else np.empty(0, np.float32)
         n_on, n_off, eps_max, count_max = kernels.pixel_pass(
-            brightness, intensity, self._photoreceptor, self._memorised, dt_s / self._lp_tau_s, leak,
+            dn, brightness, intensity.table if isinstance(intensity, _Uint8Intensity) else intensity,
+            self._photoreceptor, self._memorised, dt_s / self._lp_tau_s, leak,
             *self._kernel_theta_cmp, on_pix, on_count, off_pix, off_count)
         if eps_max > 0.3:
             self.stats.frames_lowpass_eps_over_0_3 += 1
@@ -543,7 +574,7 @@ class DvsEmulator:
         return EventChunk(x_of[ev_pix], y_of[ev_pix], t, polarity[owner]), kept
 
     # -- shot noise -----------------------------------------------------------------------------
-    def _shot_noise(self, intensity: np.ndarray, dt_s: float, t_us: int) -> EventChunk:
+    def _shot_noise(self, intensity: np.ndarray | _Uint8Intensity, dt_s: float, t_us: int) -> EventChunk:
         p = self.params
         rng = self._rng
         if p.shot_noise_rate_hz * dt_s > 1.0:
@@ -568,7 +599,7 @@ class DvsEmulator:
             on_pix = cand[fire & on_mask]
             off_pix = cand[fire & ~on_mask]
         else:
-            q = scale * (1.0 - dim * intensity)
+            q = scale * (1.0 - dim * np.asarray(intensity))
             u = rng.random(self._n, dtype=np.float32)
             on_pix = np.flatnonzero(u > 1.0 - q * self._rho_on)
             off_pix = np.flatnonzero(u < q * self._rho_off)
