@@ -70,20 +70,27 @@ def crossing_count(a: float, b: float) -> int:
 @_jit
 def pixel_pass(
     dn: np.ndarray, brightness: np.ndarray, intensity: np.ndarray, photoreceptor: np.ndarray, memorised: np.ndarray,
-    dt_over_tau: float, leak_decrement: np.ndarray, theta_on: np.ndarray, theta_off: np.ndarray,
+    dt_over_tau: float, leak_scale: np.ndarray, jitter: np.ndarray, leak: np.ndarray, theta_leak: np.ndarray,
+    theta_on: np.ndarray, theta_off: np.ndarray,
     on_pix: np.ndarray, on_count: np.ndarray, off_pix: np.ndarray, off_count: np.ndarray,
 ) -> tuple[int, int, float, int]:
     """Low-pass, leak, difference and counts for every pixel (float64 state, float32 lin-log input).
 
     With a uint8 frame ``dn`` (flat), ``brightness`` and ``intensity`` are its 256-entry look-up tables and
     are read per pixel here (no full-frame maps); with ``dn`` empty they are the per-pixel maps.
-    ``leak_decrement`` is empty without leak; ``theta_on/off`` hold one value (uniform, the double
-    scalar) or one per pixel (float32 values as float64). Fills the ON and OFF pixel lists and returns
-    (number of ON pixels, number of OFF pixels, largest ε before clamping, largest count).
+    The leak decrement Δt·(mᵢ·R)·(1 − j·ζᵢ)·θ⁺ is computed in float32 in the numpy path's order, from
+    ``leak_scale`` (mᵢ; empty without leak), ``jitter`` (ζᵢ; empty without jitter), ``leak`` = float32
+    [R, j, Δt] and ``theta_leak`` (θ⁺ as float32, one value or one per pixel). ``theta_on/off`` hold one
+    value (uniform, the double scalar) or one per pixel (float32 values as float64). Fills the ON and OFF
+    pixel lists and returns (number of ON pixels, number of OFF pixels, largest ε before clamping, largest
+    count).
     """
     n = photoreceptor.shape[0]
     lookup = dn.shape[0] > 0
-    leak = leak_decrement.shape[0] > 0
+    has_leak = leak_scale.shape[0] > 0
+    has_jitter = jitter.shape[0] > 0
+    per_pixel_leak = theta_leak.shape[0] > 1
+    one = np.float32(1.0)
     per_pixel_on = theta_on.shape[0] > 1
     per_pixel_off = theta_off.shape[0] > 1
     n_on = 0
@@ -100,8 +107,12 @@ def pixel_pass(
         p = (1.0 - eps) * photoreceptor[i] + eps * np.float64(brightness[j])
         photoreceptor[i] = p
         b = memorised[i]
-        if leak:
-            b = b - np.float64(leak_decrement[i])
+        if has_leak:
+            rate = leak_scale[i] * leak[0]
+            if has_jitter:
+                rate = rate * (one - leak[1] * jitter[i])
+            decrement = leak[2] * rate * (theta_leak[i] if per_pixel_leak else theta_leak[0])
+            b = b - np.float64(decrement)
             memorised[i] = b
         d = p - b
         th_on = theta_on[i] if per_pixel_on else theta_on[0]

@@ -383,11 +383,16 @@ class DvsEmulator:
                                       np.atleast_1d(np.asarray(self._theta_off_cmp, np.float64)))
             self._kernel_theta = (np.atleast_1d(self._theta_on), np.atleast_1d(self._theta_off))
         on_pix, on_count, off_pix, off_count = self._kernel_buffers[:4]
-        leak = self._leak_decrement(dt_s) if p.leak_rate_hz > 0 else np.empty(0, np.float32)
+        no_f32 = np.empty(0, np.float32)
+        leak_scale, jitter = no_f32, no_f32
+        if p.leak_rate_hz > 0:
+            leak_scale = self._leak_scale
+            jitter = self._jitter_normals() if p.leak_jitter_fraction > 0 else no_f32
+        leak = np.array([p.leak_rate_hz, p.leak_jitter_fraction, dt_s], np.float32)
         n_on, n_off, eps_max, count_max = kernels.pixel_pass(
             dn, brightness, intensity.table if isinstance(intensity, _Uint8Intensity) else intensity,
-            self._photoreceptor, self._memorised, dt_s / self._lp_tau_s, leak,
-            *self._kernel_theta_cmp, on_pix, on_count, off_pix, off_count)
+            self._photoreceptor, self._memorised, dt_s / self._lp_tau_s, leak_scale, jitter, leak,
+            self._kernel_theta[0], *self._kernel_theta_cmp, on_pix, on_count, off_pix, off_count)
         if eps_max > 0.3:
             self.stats.frames_lowpass_eps_over_0_3 += 1
         if count_max > 100:
