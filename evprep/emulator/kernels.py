@@ -178,13 +178,15 @@ def grid_events(
     n_off: int, substeps: int, times: np.ndarray, last_event_us: np.ndarray, refractory_us: float,
     step_us: float, t_prev_rel: float, memorised: np.ndarray, theta_on: np.ndarray, theta_off: np.ndarray,
     width: int, seed: int, first_on: np.ndarray, kept_on: np.ndarray, first_off: np.ndarray,
-    kept_off: np.ndarray,
+    kept_off: np.ndarray, shot_on: np.ndarray, shot_off: np.ndarray, t_frame: int, photoreceptor: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, int]:
     """Events of one frame on the global sub-step grid, each sub-step's block in random order.
 
     ``theta_on/off`` are the float32 thresholds (one value or one per pixel) for the credit B += n̂·θ.
     ``first_*``/``kept_*`` are scratch buffers (one entry per pixel at least), reused from frame to frame
-    so that no fresh memory is touched per frame but the events themselves.
+    so that no fresh memory is touched per frame but the events themselves. The shot-noise pixels
+    ``shot_on``/``shot_off`` (raster order) are appended at ``t_frame`` (ON block, then OFF block) and
+    their memorised brightness is reset to ``photoreceptor`` after the credit.
     Returns (x, y, t, p, ON events kept, OFF events kept).
     """
     total_on, stride = _kept_events(on_pix, on_count, n_on, last_event_us, refractory_us, step_us, t_prev_rel,
@@ -202,10 +204,11 @@ def grid_events(
             size[m] += size[m - stride]
         start[m + 1] = start[m] + size[m]
     total = total_on + total_off
-    x = np.empty(total, np.uint16)
-    y = np.empty(total, np.uint16)
-    t = np.empty(total, np.int64)
-    p = np.empty(total, np.uint8)
+    size_all = total + shot_on.shape[0] + shot_off.shape[0]
+    x = np.empty(size_all, np.uint16)
+    y = np.empty(size_all, np.uint16)
+    t = np.empty(size_all, np.int64)
+    p = np.empty(size_all, np.uint8)
     fill = np.zeros(substeps + 1, np.int64)
     state = np.uint64(seed)
     state = _shuffle_in(on_pix, first_on, kept_on, n_on, stride, 1, width, start, fill, x, y, p, state)
@@ -214,6 +217,17 @@ def grid_events(
         t[start[m]: start[m + 1]] = times[m]
     _credit(on_pix, kept_on, n_on, memorised, theta_on, 1.0)
     _credit(off_pix, kept_off, n_off, memorised, theta_off, -1.0)
+    e = total
+    for polarity in (1, 0):
+        shot = shot_on if polarity == 1 else shot_off
+        for k in range(shot.shape[0]):
+            i = shot[k]
+            x[e] = i % width
+            y[e] = i // width
+            t[e] = t_frame
+            p[e] = polarity
+            memorised[i] = photoreceptor[i]
+            e += 1
     return x, y, t, p, total_on, total_off
 
 

@@ -93,6 +93,7 @@ _INTENSITY_LUT = (_DN + PHOTORECEPTOR_INTENSITY_OFFSET_DN) / PHOTORECEPTOR_INTEN
 
 
 _NO_DN = np.empty(0, np.uint8)
+_NO_PIX = np.empty(0, np.int64)
 
 
 class _Uint8Intensity:
@@ -297,15 +298,16 @@ class DvsEmulator:
         dt_us = t_us - t_prev
         dt_s = dt_us * 1e-6
         self.stats.frames += 1
+        shot_noise = p.shot_noise_rate_hz > 0 and self._noise is None
         if self.uses_compiled_kernels:
-            chunk = self._compiled_step(dn, brightness, intensity, t_prev, dt_us, dt_s)
+            chunk = self._compiled_step(dn, brightness, intensity, t_prev, t_us, shot_noise)
         else:
             chunk = self._numpy_step(brightness, intensity, t_prev, dt_us, dt_s)
-        # 10. Shot noise, stamped at the frame time, last in the frame.
-        if p.shot_noise_rate_hz > 0 and self._noise is None:
-            shot = self._shot_noise(intensity, dt_s, t_us)
-            if len(shot):
-                chunk = EventChunk.concatenate([chunk, shot])
+            # 10. Shot noise, stamped at the frame time, last in the frame.
+            if shot_noise:
+                shot = self._shot_chunk(*self._draw_shot_noise(intensity, dt_s), t_us)
+                if len(shot):
+                    chunk = EventChunk.concatenate([chunk, shot])
         self._t_prev = t_us
         return chunk
 
@@ -374,9 +376,15 @@ class DvsEmulator:
         return np.float32(dt_s) * rate * self._theta_on
 
     def _compiled_step(self, dn: np.ndarray, brightness: np.ndarray, intensity: np.ndarray | _Uint8Intensity,
-                       t_prev: int, dt_us: int, dt_s: float) -> EventChunk:
-        """Steps 1–9 with the numba kernels (v2e timing, float64 state); the same state as :meth:`_numpy_step`."""
+                       t_prev: int, t_us: int, shot_noise: bool) -> EventChunk:
+        """Steps 1–10 with the numba kernels (v2e timing, float64 state); the numpy path's state and events.
+
+        Shot noise is drawn (from the same random stream, in the same order) before the events are written,
+        so that its events go straight to the end of the frame's arrays instead of a concatenation.
+        """
         p = self.params
+        dt_us = t_us - t_prev
+        dt_s = dt_us * 1e-6
         if self._kernel_buffers is None:
             self._kernel_buffers = tuple(np.empty(self._n, np.int64) for _ in range(8))
             self._kernel_theta_cmp = (np.atleast_1d(np.asarray(self._theta_on_cmp, np.float64)),
@@ -397,8 +405,9 @@ class DvsEmulator:
             self.stats.frames_lowpass_eps_over_0_3 += 1
         if count_max > 100:
             self.stats.frames_count_over_100 += 1
+        shot_on, shot_off = self._draw_shot_noise(intensity, dt_s) if shot_noise else (_NO_PIX, _NO_PIX)
         if n_on + n_off == 0:
-            return EventChunk.empty()
+            return self._shot_chunk(shot_on, shot_off, t_us)
         substeps = max(count_max, 1)
         self.stats.max_substeps = max(self.stats.max_substeps, substeps)
         times = t_prev + (np.arange(substeps + 1, dtype=np.int64) * dt_us) // substeps
@@ -406,7 +415,8 @@ class DvsEmulator:
         x, y, t, pol, kept_on, kept_off = kernels.grid_events(
             on_pix, on_count, n_on, off_pix, off_count, n_off, substeps, times, self._last_event_us,
             p.refractory_period_s * 1e6, dt_us / substeps, float(t_prev - self._origin), self._memorised,
-            *self._kernel_theta, self.width, seed, *self._kernel_buffers[4:])
+            *self._kernel_theta, self.width, seed, *self._kernel_buffers[4:], shot_on, shot_off, t_us,
+            self._photoreceptor)
         self.stats.on_events += kept_on
         self.stats.off_events += kept_off
         crossings = int(on_count[:n_on].sum()) + int(off_count[:n_off].sum())
@@ -579,7 +589,8 @@ class DvsEmulator:
         return EventChunk(x_of[ev_pix], y_of[ev_pix], t, polarity[owner]), kept
 
     # -- shot noise -----------------------------------------------------------------------------
-    def _shot_noise(self, intensity: np.ndarray | _Uint8Intensity, dt_s: float, t_us: int) -> EventChunk:
+    def _draw_shot_noise(self, intensity: np.ndarray | _Uint8Intensity, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """The pixels with an ON and with an OFF shot-noise event this frame (each in raster order)."""
         p = self.params
         rng = self._rng
         if p.shot_noise_rate_hz * dt_s > 1.0:
@@ -589,7 +600,7 @@ class DvsEmulator:
         # An upper bound of qρ⁺ + qρ⁻ over the frame (a hair above it against rounding), without full-frame maps.
         bound = scale * (1.0 - dim * float(intensity.min())) * self._rho_sum_max * (1.0 + 1e-9)
         if bound <= 0:
-            return EventChunk.empty()
+            return _NO_PIX, _NO_PIX
         if bound < _SPARSE_SHOT_LIMIT:
             # Thinning: each pixel is a candidate with probability `bound` (binomial count, uniform subset),
             # then kept with p_any/bound and made ON with p_on/p_any — the same per-pixel probabilities.
@@ -610,6 +621,10 @@ class DvsEmulator:
             off_pix = np.flatnonzero(u < q * self._rho_off)
         self.stats.shot_on_events += len(on_pix)
         self.stats.shot_off_events += len(off_pix)
+        return on_pix, off_pix
+
+    def _shot_chunk(self, on_pix: np.ndarray, off_pix: np.ndarray, t_us: int) -> EventChunk:
+        """The shot-noise events (ON block, then OFF block, at t_k); each such pixel's B is reset to P."""
         noisy = np.concatenate([on_pix, off_pix])
         if not len(noisy):
             return EventChunk.empty()

@@ -263,9 +263,10 @@ def moving_bar_frames(width: int = 48, height: int = 16, n: int = 12) -> list[np
     return [np.where(np.abs(xx - (8 + 2.5 * k)) < 4, 220.0, 25.0).astype(np.float32) for k in range(n)]
 
 
-def test_ordering_monotone_and_shot_noise_last() -> None:
+@pytest.mark.parametrize("cutoff_hz", [0.0, 5000.0])  # numpy, and the compiled kernels where numba is installed
+def test_ordering_monotone_and_shot_noise_last(cutoff_hz: float) -> None:
     width, height = 48, 16
-    params = ideal(shot_noise_rate_hz=300.0)
+    params = ideal(shot_noise_rate_hz=300.0, cutoff_hz=cutoff_hz)
     em = DvsEmulator(params, width, height, seed=1)
     frames = moving_bar_frames(width, height)
     for f in frames:

@@ -124,7 +124,9 @@ def test_lin_log_round_trip_is_exact_over_thousands_of_frames() -> None:
     default_params(),
     default_params().with_overrides(refractory_period_s=0.002, leak_rate_hz=2.0, cutoff_hz=80.0),
     NOISE_FREE.with_overrides(sigma_thres=0.05),
-], ids=["cli-defaults", "long-refractory-slow-lowpass", "mismatch-only"])
+    default_params().with_overrides(shot_noise_rate_hz=10.0),
+    default_params().with_overrides(shot_noise_rate_hz=300.0),
+], ids=["cli-defaults", "long-refractory-slow-lowpass", "mismatch-only", "sparse-shot-noise", "dense-shot-noise"])
 def test_compiled_kernels_give_the_numpy_state_and_events(params: DvsParams) -> None:
     rng = np.random.default_rng(1)
     texture = cv2.GaussianBlur((rng.random((48, 200)) * 230 + 10).astype(np.float32), (0, 0), 1.2)
@@ -143,6 +145,8 @@ def test_compiled_kernels_give_the_numpy_state_and_events(params: DvsParams) -> 
         assert np.array_equal(fast.memorised_brightness, plain.memorised_brightness)
         total += len(a)
     assert total > 5000 and fast.stats == plain.stats
+    if params.shot_noise_rate_hz > 1:
+        assert fast.stats.shot_on_events + fast.stats.shot_off_events > 50
 
 
 @pytest.mark.skipif(not kernels.HAVE_NUMBA, reason="no numba")
