@@ -61,7 +61,8 @@ def drive_frames(n: int, fps: float, speed_px: float) -> list[tuple[int, np.ndar
 
 #: v2e (real, CPU, one thread) took 3.8× the time of the emulator of commit 1e7956a on 30 fps video (issue 17) ...
 V2E_PER_OLD = 3.8
-#: ... and that emulator ran this many times faster than today's loop baseline on the 30 fps scenario.
+#: ... and that emulator ran this many times faster than today's loop baseline on the 30 fps scenario (median of
+#: six alternating runs of bench_emulator_calibration.py: 1.90, 2.12, 2.10, 2.34, 2.16, 1.91).
 LOOP_PER_OLD = 2.1
 V2E_PER_LOOP = V2E_PER_OLD / LOOP_PER_OLD
 
