@@ -15,6 +15,7 @@ from evprep.codecs import DEFAULT_CODEC
 from evprep.emulator.interpolate import InterpolationConfig
 from evprep.emulator.params import DvsParams
 from evprep.emulator.pipeline import Emulation, prepare_frame
+from evprep.emulator.pixel import resolve_backend
 from evprep.emulator.v2e_h5 import V2eH5Writer
 from evprep.emulator.v2e_text import V2eTextWriter
 from evprep.errors import EvprepError
@@ -169,7 +170,10 @@ def _chain(first: tuple[int, np.ndarray], rest: Iterator[tuple[int, np.ndarray]]
 
 def _provenance(params: DvsParams, seed: int, emulation: Emulation, width: int, height: int) -> dict[str, Any]:
     cfg = emulation.interpolator.config
+    em = emulation.emulator
+    # The order of events within one sub-step depends on the backend (numpy or the numba kernels).
     return {"model": "v2e pixel model (evprep.emulator)", "params": params.to_dict(), "seed": seed,
+            "backend": em.backend if em is not None else resolve_backend("auto"),
             "width": width, "height": height,
             "interpolation": {"mode": cfg.mode, "upsampling": cfg.upsampling,
                               "timestamp_resolution_us": cfg.timestamp_resolution_us,

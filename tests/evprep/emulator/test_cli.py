@@ -12,7 +12,7 @@ import pytest
 from click.testing import CliRunner
 
 from evprep.cli import main
-from evprep.emulator import DvsParams, emulate
+from evprep.emulator import DvsParams, emulate, kernels
 from evprep.emulator.v2e_text import read_v2e_text
 from evprep.events import EventChunk
 from evprep.recording import Recording
@@ -58,6 +58,7 @@ def test_image_folder_with_frame_rate_to_recording(folder: Path, tmp_path: Path)
         emulator = json.loads(rec.attrs["emulator"])
         assert emulator["params"]["sigma_thres"] == 0.02
         assert emulator["statistics"]["source_frames"] == 10
+        assert emulator["backend"] == ("numba" if kernels.HAVE_NUMBA else "numpy")
         events = EventChunk.concatenate(rec.iter_events())
     # The CLI adds nothing to the library: the same frames through emulate() give the same events.
     frames = [(k * 10_000, cv2.cvtColor(scene(k), cv2.COLOR_BGR2GRAY)) for k in range(10)]
