@@ -173,3 +173,45 @@ def test_unknown_or_missing_backend_is_a_clear_error(monkeypatch: pytest.MonkeyP
     with pytest.raises(ValueError, match=r"backend 'numba' needs the numba package"):
         DvsEmulator(default_params(), 4, 4, backend="numba")
     assert DvsEmulator(default_params(), 4, 4).backend == "numpy"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sigma", [0.0, 0.03])
+@pytest.mark.parametrize("cutoff_hz", [300.0, 0.0])
+def test_counts_and_state_follow_torch_promotion(sigma: float, cutoff_hz: float) -> None:
+    """The noise-free model written with torch tensors as v2e holds them (a float64 frame tensor, a float32
+    lin-log frame, int32 counts times a Python-float or float32 threshold) gives our counts and B exactly."""
+    torch = pytest.importorskip("torch")
+    params = NOISE_FREE.with_overrides(sigma_thres=sigma, cutoff_hz=cutoff_hz)
+    frames = dim_flicker(150)
+    dt_us = 3333
+    em = DvsEmulator(params, 64, 48, seed=2)
+    counts = [len(em.step(f, k * dt_us)) for k, f in enumerate(frames)][1:]
+    if sigma > 0:
+        theta_on, theta_off = (torch.tensor(np.ascontiguousarray(th)) for th in em.thresholds)
+    else:
+        theta_on = theta_off = 0.2  # a Python float, as v2e keeps a uniform threshold
+    photo = memorised = None
+    expected = []
+    for frame in frames:
+        dn = torch.tensor(frame, dtype=torch.float64)
+        level = np.where(frame <= 20, frame * ((1 / 20) * math.log(20)), np.log(np.maximum(frame, 20.0)))
+        brightness = torch.tensor(np.round(level * 1e8) / 1e8).float()
+        if photo is None:
+            photo = memorised = brightness.double() if cutoff_hz > 0 else brightness
+            continue
+        if cutoff_hz > 0:
+            tau = 1 / (math.pi * 2 * cutoff_hz)
+            eps = torch.clamp((dn + 20) / 275.0 * (dt_us * 1e-6 / tau), max=1)
+            photo = (1 - eps) * photo + eps * brightness
+        else:
+            photo = brightness
+        diff = photo - memorised
+        n_on = torch.div(torch.relu(diff), theta_on, rounding_mode="floor").type(torch.int32)
+        n_off = torch.div(torch.relu(-diff), theta_off, rounding_mode="floor").type(torch.int32)
+        memorised = memorised + n_on * theta_on
+        memorised = memorised - n_off * theta_off
+        expected.append(int(n_on.sum() + n_off.sum()))
+    assert counts == expected
+    assert np.array_equal(em.memorised_brightness, memorised.numpy())
+    assert em.memorised_brightness.dtype == memorised.numpy().dtype
