@@ -8,7 +8,7 @@
 # SYNTH_JOBS=N the rendering processes (3: one per traversal; with two, the third traversal renders alone at
 # the end: on 2 idle cores 2 min 48 s with two processes, 2 min 37 s with three).
 set -euo pipefail
-EXTRAS=train
+EXTRAS=train,fast
 source "$(dirname "$0")/env.sh"
 cd "$ROOT"
 OUT="${1:-data/quickstart}"
