@@ -18,9 +18,7 @@ event count as grey, ``frames`` the intensity frame stored in the shard.
 from __future__ import annotations
 
 import json
-import os
 import re
-import shutil
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,11 +27,13 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from evprep.atomic import atomic_dir, check_output, write_bytes_atomic, write_text_atomic
 from evprep.errors import ConfigError, FormatError, ShardError
+from evprep.manifest import Role, Split
 from evprep.shards import ShardSet
 
 REPRESENTATIONS = ("ef", "count", "frames")
-ROLE_FOLDERS = {0: "database", 1: "queries"}
+ROLE_FOLDERS = {Role.DATABASE: "database", Role.QUERY: "queries"}
 UTM_BANDS = "CDEFGHJKLMNPQRSTUVWXX"  # 8° latitude bands from 80°S; X is 12° tall, hence doubled
 NAME_FIELDS = ("easting", "northing", "zone", "band", "lat", "lon", "pano_id", "tile_num", "heading", "pitch",
                "roll", "height", "timestamp", "note")
@@ -121,7 +121,7 @@ class ExportSummary:
     counts: dict[str, dict[str, int]] = field(default_factory=dict)  # split → folder → images
 
     def lines(self) -> list[str]:
-        parts = [f"{split}/{folder} {self.counts[split][folder]}" for split in ("train", "test")
+        parts = [f"{split}/{folder} {self.counts[split][folder]}" for split in Split
                  for folder in ROLE_FOLDERS.values() if folder in self.counts.get(split, {})]
         total = sum(n for folders in self.counts.values() for n in folders.values())
         return [f"{self.output}: {total} {self.representation} images ({', '.join(parts)})"]
@@ -145,54 +145,48 @@ def _write_png(path: Path, image: np.ndarray) -> None:
     ok, encoded = cv2.imencode(".png", image[..., ::-1] if image.ndim == 3 else image)
     if not ok:
         raise FormatError("PNG encoding failed", path=path)
-    path.write_bytes(encoded.tobytes())
+    write_bytes_atomic(path, encoded.tobytes())
 
 
-def export_vg(shard_dir: Path, output: Path, *, representation: str = "ef", splits: tuple[str, ...] = ("train", "test"),
+def export_vg(shard_dir: Path, output: Path, *, representation: str = "ef", splits: tuple[str, ...] = tuple(Split),
               overwrite: bool = False, progress: bool = True) -> ExportSummary:
     """Write the gmberton layout of ``shard_dir`` into ``output`` (built as ``output.partial``, then renamed)."""
     if representation not in REPRESENTATIONS:
         raise ConfigError(f"unknown representation {representation!r}; choose one of {', '.join(REPRESENTATIONS)}")
     output = Path(output)
-    if output.exists() and not overwrite:
-        raise ConfigError("output exists; pass --overwrite to replace it", path=output)
-    shards = ShardSet(shard_dir, verify=False)
-    if representation == "frames" and not shards.has_frames:
-        raise ShardError("the shards have no intensity frames (split with --frames); choose --representation ef",
-                         path=shard_dir)
-    bins = shards.bins
-    rows = np.flatnonzero(bins["split"].isin(splits).to_numpy())
-    if len(rows) == 0:
-        raise ShardError(f"no bins in the {' or '.join(splits)} split", path=shard_dir)
-
-    partial = output.with_name(output.name + ".partial")
-    if partial.exists():
-        shutil.rmtree(partial)
-    summary = ExportSummary(output, representation)
-    names: list[dict[str, Any]] = []
-    try:
-        for row in tqdm(rows, desc="export", unit="image", disable=not progress):
-            b = bins.iloc[int(row)]
-            split, folder = str(b["split"]), ROLE_FOLDERS[int(b["role"])]
-            directory = partial / "images" / split / folder
-            directory.mkdir(parents=True, exist_ok=True)
-            name = vg_name(easting=float(b["easting"]), northing=float(b["northing"]), crs=shards.crs,
-                           lat=float(b["lat"]), lon=float(b["lon"]), pano_id=f"{b['recording']}-{int(b['id'])}",
-                           timestamp=int(b["t_start"]), note=str(b["recording"]))
-            _write_png(directory / name, bin_image(shards, int(row), representation))
-            summary.counts.setdefault(split, {}).setdefault(folder, 0)
-            summary.counts[split][folder] += 1
-            names.append({"id": int(b["id"]), "file": f"images/{split}/{folder}/{name}"})
-        info = {"format": "evprep.export.vg", "source": str(Path(shard_dir).resolve()), "representation":
-                representation, "crs": shards.crs, "sensor_size": list(shards.sensor_size),
-                "thresholds": shards.thresholds, "counts": summary.counts, "images": names}
-        (partial / "export.json").write_text(json.dumps(info, indent=1), encoding="utf-8")
-    except BaseException:
-        shutil.rmtree(partial, ignore_errors=True)  # an interrupted export leaves nothing behind
-        raise
-    finally:
-        shards.close()
-    if output.exists():
-        shutil.rmtree(output)
-    os.replace(partial, output)
+    check_output(output, overwrite)
+    with ShardSet(shard_dir, verify=False) as shards:
+        if representation == "frames" and not shards.has_frames:
+            raise ShardError("the shards have no intensity frames", path=shard_dir, fix="export_frames")
+        rows = np.flatnonzero(shards.bins["split"].isin(splits).to_numpy())
+        if len(rows) == 0:
+            raise ShardError(f"no bins in the {' or '.join(splits)} split", path=shard_dir)
+        summary = ExportSummary(output, representation)
+        # An interrupted export leaves nothing behind: the folder is built aside and swapped in at the end.
+        with atomic_dir(output, overwrite=overwrite) as partial:
+            names = _export_images(shards, rows, partial, representation, summary, progress)
+            info = {"format": "evprep.export.vg", "source": str(Path(shard_dir).resolve()), "representation":
+                    representation, "crs": shards.crs, "sensor_size": list(shards.sensor_size),
+                    "thresholds": shards.thresholds, "counts": summary.counts, "images": names}
+            write_text_atomic(partial / "export.json", json.dumps(info, indent=1))
     return summary
+
+
+def _export_images(shards: ShardSet, rows: np.ndarray, partial: Path, representation: str, summary: ExportSummary,
+                   progress: bool) -> list[dict[str, Any]]:
+    """One PNG per bin of ``rows`` under ``partial/images/<split>/<role folder>/``; returns the name list."""
+    bins = shards.bins
+    names: list[dict[str, Any]] = []
+    for row in tqdm(rows, desc="export", unit="image", disable=not progress):
+        b = bins.iloc[int(row)]
+        split, folder = str(b["split"]), ROLE_FOLDERS[Role(int(b["role"]))]
+        directory = partial / "images" / split / folder
+        directory.mkdir(parents=True, exist_ok=True)
+        name = vg_name(easting=float(b["easting"]), northing=float(b["northing"]), crs=shards.crs,
+                       lat=float(b["lat"]), lon=float(b["lon"]), pano_id=f"{b['recording']}-{int(b['id'])}",
+                       timestamp=int(b["t_start"]), note=str(b["recording"]))
+        _write_png(directory / name, bin_image(shards, int(row), representation))
+        summary.counts.setdefault(split, {}).setdefault(folder, 0)
+        summary.counts[split][folder] += 1
+        names.append({"id": int(b["id"]), "file": f"images/{split}/{folder}/{name}"})
+    return names

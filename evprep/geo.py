@@ -13,7 +13,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from evprep.errors import EvprepError
+from evprep.errors import SourceError
 
 LOCAL_CRS = "local"
 
@@ -61,7 +61,7 @@ def utm_epsg(lat: float, lon: float) -> str:
 def choose_utm_crs(lat: np.ndarray, lon: np.ndarray) -> str:
     """The zone of the median fix, so that a drive crossing a zone edge is projected in one zone."""
     if len(lat) == 0:
-        raise EvprepError("no position fixes to choose a UTM zone from")
+        raise SourceError("no position fixes to choose a UTM zone from")
     return utm_epsg(float(np.median(lat)), float(np.median(lon)))
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from enum import IntEnum, StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -14,7 +15,23 @@ from evprep.errors import ShardError
 MANIFEST_FORMAT = "evprep.shards"
 FORMAT_VERSION = 1
 MANIFEST_NAME = "manifest.json"
-SPLITS = ("train", "test")
+
+
+class Split(StrEnum):
+    """A shard's split, as the manifest, the shard attribute ``split`` and the bins table write it."""
+
+    TRAIN = "train"
+    TEST = "test"
+
+
+class Role(IntEnum):
+    """A bin's role inside its split, as ``bins/role`` stores it."""
+
+    DATABASE = 0
+    QUERY = 1
+
+
+SPLITS = tuple(s.value for s in Split)
 THRESHOLD_KEYS = ("lambda_m", "delta_m", "phi_m", "random_negatives", "hard_negatives")
 
 

@@ -33,7 +33,7 @@ import numpy as np
 from evprep import __version__
 from evprep.atomic import PartialFileWriter
 from evprep.codecs import CODECS, DEFAULT_CODEC
-from evprep.errors import EvprepError, FormatError
+from evprep.errors import ConfigError, FormatError, InputError
 from evprep.events import EventChunk, MsIndexBuilder
 from evprep.geo import LOCAL_CRS, PoseTrack
 
@@ -59,7 +59,7 @@ class RecordingWriter(PartialFileWriter):
         overwrite: bool = False,
     ) -> None:
         if codec not in CODECS:
-            raise EvprepError(f"unknown compression {codec!r}; choose one of {', '.join(CODECS)}")
+            raise ConfigError(f"unknown compression {codec!r}; choose one of {', '.join(CODECS)}")
         partial = self._start(Path(path), overwrite)
         self.codec = CODECS[codec]
         self.sensor_size = sensor_size
@@ -212,7 +212,7 @@ class Recording:
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = Path(path)
         if not self.path.exists():
-            raise EvprepError("no such file", path=self.path)
+            raise InputError("no such file", path=self.path)
         try:
             self._h5 = h5py.File(self.path, "r")
         except OSError as err:

@@ -34,7 +34,7 @@ from evprep import __version__
 from evprep.atomic import atomic_path
 from evprep.codecs import CODECS
 from evprep.errors import ShardError
-from evprep.manifest import FORMAT_VERSION, THRESHOLD_KEYS, check_shards, read_manifest, sha256_file
+from evprep.manifest import FORMAT_VERSION, THRESHOLD_KEYS, Role, Split, check_shards, read_manifest, sha256_file
 
 SHARD_FORMAT = "evprep.shard"
 #: Chosen by pipelines/bench/bench_split.py: random bin reads are the trainer's hot path (docs/split.md).
@@ -86,7 +86,7 @@ class ShardWriter:
         directory: Path,
         relative: str,
         *,
-        split: str,
+        split: Split | str,
         sensor_size: tuple[int, int],
         config_hash: str,
         with_frames: bool,
@@ -94,7 +94,7 @@ class ShardWriter:
     ) -> None:
         self.directory = directory
         self.relative = relative
-        self.split = split
+        self.split = Split(split)
         self.sensor_size = sensor_size
         self.config_hash = config_hash
         self.with_frames = with_frames
@@ -155,7 +155,7 @@ class ShardWriter:
         with atomic_path(final) as tmp:
             self._write(tmp)
         self._committed = True
-        return ShardInfo(self.relative, self.split, sha256_file(final), len(self), self.n_events,
+        return ShardInfo(self.relative, self.split.value, sha256_file(final), len(self), self.n_events,
                          final.stat().st_size)
 
     def _write(self, path: Path) -> None:
@@ -173,7 +173,7 @@ class ShardWriter:
             attrs["sensor_width"] = int(width)
             attrs["sensor_height"] = int(height)
             attrs["time_unit"] = "us"
-            attrs["split"] = self.split
+            attrs["split"] = self.split.value
             attrs["config_hash"] = self.config_hash
             attrs["evprep_version"] = __version__
             attrs["compression"] = self.codec.name
@@ -403,7 +403,7 @@ class _OpenShard:
         self.h5.close()
 
 
-def select_bins(bins: pd.DataFrame, split: str, role: int | None = None) -> pd.DataFrame:
+def select_bins(bins: pd.DataFrame, split: Split | str, role: Role | None = None) -> pd.DataFrame:
     """Rows of one split (and role) — a convenience for users of :attr:`ShardSet.bins`."""
     mask = bins["split"] == split
     if role is not None:

@@ -8,7 +8,6 @@ with ``"drop"`` they are left out. Their number is always reported."""
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +19,7 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from evprep.atomic import atomic_path, write_text_atomic
+from evprep.manifest import Role
 from evvpr.data import IndexSubset, ShardDataset, collate_samples
 from evvpr.mining import neighbours_within
 
@@ -171,7 +171,7 @@ def load_model(run_or_ckpt: Path, sensor_size: tuple[int, int], device: torch.de
     return model.to(device).eval(), config, path
 
 
-def split_rows(bins: pd.DataFrame, split: str, role: int | None = None) -> np.ndarray:
+def split_rows(bins: pd.DataFrame, split: str, role: Role | None = None) -> np.ndarray:
     mask = np.ones(len(bins), dtype=bool) if split == "all" else (bins["split"] == split).to_numpy().copy()
     if role is not None:
         mask &= (bins["role"] == role).to_numpy()
@@ -185,7 +185,7 @@ def evaluate_shards(model: torch.nn.Module, shards, split: str, *, phi_m: float,
     from evprep.errors import ShardError
 
     bins = shards.bins
-    db_rows, q_rows = split_rows(bins, split, 0), split_rows(bins, split, 1)
+    db_rows, q_rows = split_rows(bins, split, Role.DATABASE), split_rows(bins, split, Role.QUERY)
     if len(db_rows) == 0 or len(q_rows) == 0:
         raise ShardError(f"the {split} split has {len(db_rows)} database and {len(q_rows)} query bins; "
                          "evaluation needs both", path=shards.directory)
@@ -205,9 +205,8 @@ def write_embeddings(path: Path, descriptors: np.ndarray, bins: pd.DataFrame, *,
     t_end, easting, northing, lat, lon (one row each); written to a temporary name, then renamed."""
     import h5py
 
-    tmp = path.with_name(path.name + ".partial")
     string = h5py.string_dtype()
-    with h5py.File(tmp, "w") as h5:
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as h5:
         h5.attrs["format"] = "evvpr.descriptors"
         h5.attrs["checkpoint"] = str(checkpoint)
         h5.attrs["crs"] = crs
@@ -219,5 +218,4 @@ def write_embeddings(path: Path, descriptors: np.ndarray, bins: pd.DataFrame, *,
             h5.create_dataset(col, data=bins[col].to_numpy(dtype=np.float64))
         for col in ("split", "recording"):
             h5.create_dataset(col, data=bins[col].astype(str).to_numpy().astype(object), dtype=string)
-    os.replace(tmp, path)
     return path

@@ -9,9 +9,36 @@ from typing import Any, TypeVar
 import click
 
 from evprep.codecs import CODECS, DEFAULT_CODEC
-from evprep.errors import EvprepError
+from evprep.errors import EvprepError, InputError
 
 F = TypeVar("F", bound=Callable[..., Any])
+
+#: What to do about an error, by its ``fix`` key: the library names no flags, the command line adds them here.
+ADVICE = {
+    "overwrite": " (use --overwrite to replace it)",
+    "overwrite_shards": " (use --overwrite to replace a shard directory)",
+    "overwrite_foreign": "; --overwrite only replaces shard directories",
+    "smaller_cell": " (use a smaller --cell)",
+    "larger_cell": " (use a larger --cell or a smaller --test-fraction)",
+    "test_roles": "; use more data, a larger --test-fraction or another --queries rule",
+    "export_frames": " (split with --frames); choose --representation ef",
+    "seqslam_frames": " (split with --frames); use --input events",
+    "gt": "; give the matching _gt.hdf5 with --gt",
+    "gps": "; give --gps",
+    "poses": "; give --poses CSV with timestamp_us,latitude,longitude or timestamp_us,easting,northing",
+    "gps_offset": "; check --gps-offset",
+    "gps_offset_or_traverse": "; pass --gps-offset SECONDS or --traverse NAME",
+    "frame_rate": " (--frame-rate)",
+    "frame_times": ": give --timestamps FILE or --frame-rate F",
+    "frame_times_or_rate": " (--timestamps or --frame-rate)",
+    "video_frame_rate": "; for a video give --frame-rate F",
+    "set": "; set it with --set",
+}
+
+
+def error_line(err: EvprepError) -> str:
+    """The library's message with the command line's advice for it."""
+    return str(err) + ADVICE.get(err.fix or "", "")
 
 
 class ErrorReportingGroup(click.Group):
@@ -21,7 +48,7 @@ class ErrorReportingGroup(click.Group):
         try:
             return super().invoke(ctx)
         except EvprepError as err:
-            raise click.ClickException(str(err)) from None
+            raise click.ClickException(error_line(err)) from None
         except KeyboardInterrupt:
             click.echo("Interrupted; partial output was removed.", err=True)
             ctx.exit(130)
@@ -55,7 +82,7 @@ def quiet_option(f: F) -> F:
 
 def existing_file(path: Path, what: str = "file") -> Path:
     if not path.exists():
-        raise EvprepError("no such file", path=path)
+        raise InputError("no such file", path=path)
     if path.is_dir():
-        raise EvprepError(f"is a folder, expected a {what}", path=path)
+        raise InputError(f"is a folder, expected a {what}", path=path)
     return path

@@ -8,6 +8,7 @@ import click
 
 from evprep.cli.common import (
     compression_option,
+    error_line,
     existing_file,
     frames_option,
     output_option,
@@ -47,16 +48,11 @@ def convert_mvsec(
     existing_file(data, ".bag or .hdf5 file")
     if gt is not None:
         existing_file(gt, ".bag or .hdf5 file")
-    source = open_mvsec(data, gt, camera=camera, events_topic=events_topic, image_topic=image_topic,
-                        gps_topic=gps_topic, pose_topic=pose_topic)
-    try:
-        files = [data] + ([gt] if gt else [])
+    with open_mvsec(data, gt, camera=camera, events_topic=events_topic, image_topic=image_topic,
+                    gps_topic=gps_topic, pose_topic=pose_topic) as source:
         summary = run_convert(source, output, frames=frames, codec=compression, overwrite=overwrite,
-                              progress=not quiet, source_files=files)
-    finally:
-        source.close()
-    for line in summary.lines():
-        click.echo(line)
+                              progress=not quiet, source_files=[data] + ([gt] if gt else []))
+    _echo_summary(summary)
 
 
 @click.command("ddd17")
@@ -74,13 +70,10 @@ def convert_ddd17(recording: Path, output: Path, frames: bool, rotate180: bool, 
     from evprep.sources.ddd17 import Ddd17Source
 
     existing_file(recording, "DDD17/DDD20 rec<time>.hdf5 file")
-    source = Ddd17Source(recording, progress=not quiet, rotate180=rotate180)
-    try:
+    with Ddd17Source(recording, progress=not quiet, rotate180=rotate180) as source:
         summary = run_convert(source, output, frames=frames, codec=compression, overwrite=overwrite,
                               progress=not quiet, source_files=[recording])
         clock = source.epochs
-    finally:
-        source.close()
     _echo_summary(summary)
     for epoch in clock:
         click.echo(f"  device clock → host: offset {epoch.offset_us / 1e6:.6f} s (spread {epoch.spread_us:.0f} µs "
@@ -108,15 +101,12 @@ def convert_brisbane(events: Path, nmea: Path, output: Path, gps_offset: float |
 
     existing_file(events, ".parquet or .bag file")
     existing_file(nmea, ".nmea file")
-    source = BrisbaneSource(events, nmea, gps_offset_s=gps_offset, traverse=traverse)
-    try:
+    with BrisbaneSource(events, nmea, gps_offset_s=gps_offset, traverse=traverse) as source:
         summary = run_convert(source, output, frames=frames, codec=compression, overwrite=overwrite,
                               progress=not quiet, source_files=[events, nmea])
         info = source.describe()
         for warning in source.warnings:
-            click.echo(f"Warning: {warning}", err=True)
-    finally:
-        source.close()
+            click.echo(f"Warning: {error_line(warning)}", err=True)
     _echo_summary(summary)
     click.echo(f"  GPS offset {info['gps_offset_us'] / 1e6:+.3f} s ({info['gps_offset_source']})")
 
@@ -155,13 +145,9 @@ def convert_h5(file: Path, output: Path, poses: Path | None, sensor_size: str | 
     existing_file(file, "event .h5 file")
     if poses is not None:
         existing_file(poses, "pose .csv file")
-    source = H5EventsSource(file, poses, sensor_size=size, time_offset_us=time_offset)
-    try:
-        files = [file] + ([poses] if poses else [])
+    with H5EventsSource(file, poses, sensor_size=size, time_offset_us=time_offset) as source:
         summary = run_convert(source, output, frames=frames, codec=compression, overwrite=overwrite,
-                              progress=not quiet, source_files=files)
-    finally:
-        source.close()
+                              progress=not quiet, source_files=[file] + ([poses] if poses else []))
     _echo_summary(summary)
     click.echo(f"  layout {source.layout}, sensor {source.sensor_size[0]}x{source.sensor_size[1]}")
 

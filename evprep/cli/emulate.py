@@ -193,14 +193,10 @@ def convert_robotcar(ctx: click.Context, traversal: Path, output: Path, camera: 
 
     params = params_from_cli(ctx, kwargs)
     interpolation = interpolation_from_cli(kwargs)
-    source = RobotcarSource(traversal, camera=camera, width=width, height=height, params=params,
-                            seed=kwargs["seed"], interpolation=interpolation, lut=lut, gps=gps,
-                            progress=not quiet)
-    try:
+    with RobotcarSource(traversal, camera=camera, width=width, height=height, params=params, seed=kwargs["seed"],
+                        interpolation=interpolation, lut=lut, gps=gps, progress=not quiet) as source:
         summary = run_convert(source, output, frames=frames, codec=compression, overwrite=overwrite,
                               progress=not quiet, source_files=source.source_files(),
                               extra_attrs={"emulator": source.emulator_provenance()})
-    finally:
-        source.close()
     for line in summary.lines():
         click.echo(line)

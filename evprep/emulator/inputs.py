@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from evprep.errors import SourceError
+from evprep.errors import ConfigError, SourceError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
 TIME_UNITS = {"s": 1_000_000.0, "ms": 1000.0, "us": 1.0}
@@ -107,13 +107,13 @@ def open_input(path: Path, *, timestamps: Path | None = None, time_unit: str = "
     if not path.exists():
         raise SourceError("no such file or folder", path=path)
     if frame_rate is not None and frame_rate <= 0:
-        raise SourceError(f"--frame-rate must be positive, got {frame_rate}")
+        raise ConfigError(f"frame rate must be positive, got {frame_rate}", fix="frame_rate")
     if path.is_dir():
         images = list_images(path)
         if not images:
             raise SourceError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in the folder", path=path)
         if timestamps is not None and frame_rate is not None:
-            raise SourceError("give either --timestamps or --frame-rate, not both")
+            raise ConfigError("give either frame times or a frame rate, not both", fix="frame_times_or_rate")
         if timestamps is not None:
             times = read_timestamps(timestamps, time_unit)
             if len(times) != len(images):
@@ -122,11 +122,10 @@ def open_input(path: Path, *, timestamps: Path | None = None, time_unit: str = "
         elif frame_rate is not None:
             times = np.round(np.arange(len(images)) * (1e6 / frame_rate)).astype(np.int64)
         else:
-            raise SourceError("an image folder needs frame times: give --timestamps FILE or --frame-rate F",
-                              path=path)
+            raise SourceError("an image folder needs frame times", path=path, fix="frame_times")
         return FrameInput(path, "images", times_us=times, images=images)
     if timestamps is not None:
-        raise SourceError("--timestamps applies to image folders; for a video give --frame-rate", path=path)
+        raise ConfigError("frame times from a file apply to image folders", path=path, fix="video_frame_rate")
     cap = cv2.VideoCapture(str(path))
     try:
         if not cap.isOpened():
@@ -136,5 +135,5 @@ def open_input(path: Path, *, timestamps: Path | None = None, time_unit: str = "
         cap.release()
     rate = frame_rate or fps
     if not rate or rate <= 0:
-        raise SourceError("the video does not state its frame rate; give --frame-rate F", path=path)
+        raise SourceError("the video does not state its frame rate", path=path, fix="video_frame_rate")
     return FrameInput(path, "video", frame_rate=rate)

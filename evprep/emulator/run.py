@@ -17,7 +17,7 @@ from evprep.emulator.params import DvsParams
 from evprep.emulator.pipeline import Emulation, prepare_frame
 from evprep.emulator.v2e_h5 import V2eH5Writer
 from evprep.emulator.v2e_text import V2eTextWriter
-from evprep.errors import EvprepError
+from evprep.errors import ConfigError, SourceError
 from evprep.events import EventChunk
 from evprep.geo import PoseTrack
 from evprep.recording import RecordingWriter
@@ -94,12 +94,12 @@ def emulate_to_file(
 ) -> EmulateSummary:
     """Emulate ``frames`` (absolute µs, grey or BGR images of any size) and write ``output`` atomically."""
     if output_format not in OUTPUT_FORMATS:
-        raise EvprepError(f"unknown output format {output_format!r}; choose one of {', '.join(OUTPUT_FORMATS)}")
+        raise ConfigError(f"unknown output format {output_format!r}; choose one of {', '.join(OUTPUT_FORMATS)}")
     started = time.perf_counter()
     iterator = iter(frames)
     first = next(iterator, None)
     if first is None:
-        raise EvprepError("no readable frames", path=input_path)
+        raise SourceError("no readable frames", path=input_path)
     if width is None or height is None:
         h, w = first[1].shape[:2]
         width, height = width or w, height or h

@@ -19,7 +19,7 @@ import h5py
 import numpy as np
 
 from evprep.atomic import PartialFileWriter
-from evprep.errors import EvprepError
+from evprep.errors import OutputError
 from evprep.events import EventChunk
 
 #: Rows per HDF5 chunk and per write; v2e extends the dataset after every frame, we buffer.
@@ -61,7 +61,7 @@ class V2eH5Writer(PartialFileWriter):
             return
         t_rel = chunk.t - self.t_origin_us
         if int(t_rel[0]) < 0 or int(t_rel[-1]) >= UINT32_US_LIMIT:
-            raise EvprepError(f"event time {int(t_rel[-1])} µs after the first frame does not fit v2e's uint32 µs "
+            raise OutputError(f"event time {int(t_rel[-1])} µs after the first frame does not fit v2e's uint32 µs "
                               "column (about 71.6 min)", path=self.path)
         rows = np.empty((len(chunk), 4), np.uint32)
         rows[:, 0] = v2e_time_us(t_rel)

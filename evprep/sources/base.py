@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any, NamedTuple, Protocol, runtime_checkable
+from types import TracebackType
+from typing import Any, NamedTuple, Protocol, Self, runtime_checkable
 
 import h5py
 import numpy as np
@@ -47,6 +48,29 @@ class Source(Protocol):
     def counts(self) -> dict[str, int]:
         """Skipped or repaired items, by reason (complete after events(), poses() and frames() ran)."""
         ...
+
+    def close(self) -> None:
+        """Release the files the source holds open."""
+        ...
+
+    def __enter__(self) -> Self: ...
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None: ...
+
+
+class SourceBase:
+    """The base of every source class: ``with open_source(...) as src:`` closes it, also when the block raises."""
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
 
 
 #: File kinds recognised by their first bytes.

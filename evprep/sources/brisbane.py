@@ -23,10 +23,10 @@ from typing import Any
 
 import numpy as np
 
-from evprep.errors import FormatError, SourceError
+from evprep.errors import FormatError, Notice, SourceError
 from evprep.events import EventChunk
 from evprep.geo import PoseTrack, sort_unique_times, track_from_wgs84
-from evprep.sources.base import Frame, sniff_format
+from evprep.sources.base import Frame, SourceBase, sniff_format
 from evprep.sources.rosbag import (
     EventArrayStream,
     image_frames,
@@ -179,7 +179,7 @@ def _sentence_times(records: list[tuple[int, dt.date | None, dt.time, float, flo
 
 
 # -- the source -----------------------------------------------------------------------------------------
-class BrisbaneSource:
+class BrisbaneSource(SourceBase):
     """One Brisbane-Event-VPR traverse: events (parquet or bag) + the camera's NMEA file."""
 
     name = "brisbane"
@@ -206,7 +206,7 @@ class BrisbaneSource:
         self.gps_offset_s = gps_offset_s
         self.events_topic = events_topic
         self.image_topic = image_topic
-        self.warnings: list[str] = []
+        self.warnings: list[Notice] = []
         self._counts: dict[str, int] = {}
         self._offset_us = 0
         self._offset_reason = ""
@@ -275,10 +275,9 @@ class BrisbaneSource:
         else:
             self._offset_us = 0
             self._offset_reason = "none known"
-            self.warnings.append(
+            self.warnings.append(Notice(
                 "no published GPS offset for this traverse (not recognised from the file names): the NMEA "
-                "times are used as they are; pass --gps-offset SECONDS or --traverse NAME"
-            )
+                "times are used as they are", fix="gps_offset_or_traverse"))
 
     def poses(self) -> PoseTrack:
         fixes = read_nmea(self.nmea_path)
@@ -290,8 +289,8 @@ class BrisbaneSource:
             raise SourceError(
                 f"the GPS fixes shifted by {self._offset_us / 1e6:+.2f} s ({self._offset_reason}) span "
                 f"{t[0] / 1e6:.2f}–{t[-1] / 1e6:.2f} s and do not overlap the events "
-                f"({ev0 / 1e6:.2f}–{ev1 / 1e6:.2f} s); check --gps-offset",
-                path=self.nmea_path,
+                f"({ev0 / 1e6:.2f}–{ev1 / 1e6:.2f} s)",
+                path=self.nmea_path, fix="gps_offset",
             )
         track, dup = sort_unique_times(track_from_wgs84(t, fixes.lat, fixes.lon, fixes.alt))
         # RMC and GGA report the same fix: the second of each pair is a repeat, not damage.

@@ -37,7 +37,7 @@ from tqdm import tqdm
 from evprep.errors import FormatError, SourceError
 from evprep.events import EventChunk
 from evprep.geo import PoseTrack, sort_unique_times, track_from_wgs84
-from evprep.sources.base import Frame, open_h5
+from evprep.sources.base import Frame, SourceBase, open_h5
 from evprep.sources.h5vlen import DirectRows, H5pyRows
 
 SENSOR_SIZE = (346, 260)  # DAVIS346B (width, height) in every DDD17/DDD20 file
@@ -146,7 +146,7 @@ def decode_polarity(
     return EventChunk(x, y, t, p), n_invalid, n_outside
 
 
-class Ddd17Source:
+class Ddd17Source(SourceBase):
     """A DDD17/DDD20 ``rec<time>.hdf5`` recording (one drive)."""
 
     name = "ddd17"

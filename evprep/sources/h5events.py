@@ -27,7 +27,7 @@ import numpy as np
 from evprep.errors import FormatError, SourceError
 from evprep.events import EventChunk
 from evprep.geo import PoseTrack, sort_unique_times, track_from_local, track_from_wgs84
-from evprep.sources.base import Frame, open_h5
+from evprep.sources.base import Frame, SourceBase, open_h5
 
 DSEC_SENSOR_SIZE = (640, 480)
 V2E_SENSOR_SIZE = (346, 260)
@@ -116,7 +116,7 @@ def read_pose_csv(path: Path) -> PoseTrack:
     return track
 
 
-class H5EventsSource:
+class H5EventsSource(SourceBase):
     """A DSEC-layout or v2e event HDF5 file, with positions from a CSV (or the file's own ``/poses``)."""
 
     name = "h5events"
@@ -208,9 +208,8 @@ class H5EventsSource:
             return PoseTrack(grp["t"][:], grp["easting"][:], grp["northing"][:], get("lat"), get("lon"),
                              get("alt"), crs)
         raise SourceError(
-            f"no positions: {'DSEC' if self.layout == 'dsec' else 'v2e'} event files carry none; give --poses "
-            "CSV with timestamp_us,latitude,longitude or timestamp_us,easting,northing",
-            path=self.path,
+            f"no positions: {'DSEC' if self.layout == 'dsec' else 'v2e'} event files carry none",
+            path=self.path, fix="poses",
         )
 
     def frames(self) -> Iterator[Frame]:

@@ -22,7 +22,7 @@ import numpy as np
 from evprep.errors import FormatError, SourceError
 from evprep.events import EventChunk
 from evprep.geo import PoseTrack, sort_unique_times, track_from_local, track_from_wgs84
-from evprep.sources.base import Frame, open_h5, sniff_format
+from evprep.sources.base import Frame, SourceBase, open_h5, sniff_format
 from evprep.sources.rosbag import (
     EventArrayStream,
     available_topics,
@@ -86,7 +86,7 @@ def _valid_fix_mask(status: np.ndarray, lat: np.ndarray, lon: np.ndarray) -> np.
     return (status >= 0) & np.isfinite(lat) & np.isfinite(lon)
 
 
-class MvsecBagSource:
+class MvsecBagSource(SourceBase):
     """An MVSEC ``<seq>_data.bag`` with its ``<seq>_gt.bag``."""
 
     name = "mvsec"
@@ -200,7 +200,7 @@ class MvsecBagSource:
             self._gt.close()
 
 
-class MvsecHdf5Source:
+class MvsecHdf5Source(SourceBase):
     """An MVSEC ``<seq>_data.hdf5`` with its ``<seq>_gt.hdf5`` (local Cartographer poses; no GPS)."""
 
     name = "mvsec"
@@ -236,8 +236,7 @@ class MvsecHdf5Source:
 
     def poses(self) -> PoseTrack:
         if self.gt_path is None:
-            raise SourceError("MVSEC HDF5 files carry no GPS; give the matching _gt.hdf5 with --gt",
-                              path=self.data_path)
+            raise SourceError("MVSEC HDF5 files carry no GPS", path=self.data_path, fix="gt")
         with open_h5(self.gt_path) as gt:
             key = "davis/left/pose"
             if key not in gt or f"{key}_ts" not in gt:

@@ -34,7 +34,7 @@ from evprep.emulator.pipeline import Emulation, prepare_frame
 from evprep.errors import FormatError, SourceError
 from evprep.events import EventChunk, rechunk
 from evprep.geo import PoseTrack, sort_unique_times, track_from_wgs84
-from evprep.sources.base import Frame
+from evprep.sources.base import Frame, SourceBase
 
 
 @dataclass(frozen=True)
@@ -119,7 +119,7 @@ def load_lut(path: Path, image_size: tuple[int, int]) -> tuple[np.ndarray, np.nd
 def read_positions(path: Path) -> tuple[PoseTrack, dict[str, int], dict[str, Any]]:
     """Poses from ``ins.csv`` or ``gps.csv`` (by header names); returns (track, counts, cross-check info)."""
     if not path.is_file():
-        raise SourceError("no such position file (expected gps/ins.csv; give --gps)", path=path)
+        raise SourceError("no such position file (expected gps/ins.csv)", path=path, fix="gps")
     try:
         table = pd.read_csv(path, dtype=str, skipinitialspace=True)
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as err:
@@ -180,7 +180,7 @@ def _zone_number(zone: Any) -> int:
     return int(digits) if digits else -1
 
 
-class RobotcarSource:
+class RobotcarSource(SourceBase):
     """One RobotCar traversal and camera, emulated into events (implements the Source protocol)."""
 
     name = "robotcar"
@@ -223,7 +223,7 @@ class RobotcarSource:
         self._maps = load_lut(lut, self.image_size) if lut is not None else None
         self.gps_path = Path(gps) if gps is not None else self.traversal / "gps" / "ins.csv"
         if not self.gps_path.is_file():
-            raise SourceError("no such position file (expected gps/ins.csv; give --gps)", path=self.gps_path)
+            raise SourceError("no such position file (expected gps/ins.csv)", path=self.gps_path, fix="gps")
         self.progress = progress
         self._counts: dict[str, int] = {"timestamps_not_increasing": dropped}
         self._pose_check: dict[str, Any] = {}
@@ -344,12 +344,6 @@ class RobotcarSource:
 
     def close(self) -> None:
         self._reset_spool()
-
-    def __enter__(self) -> RobotcarSource:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def open_robotcar(traversal: str | os.PathLike[str], **kwargs: Any) -> RobotcarSource:

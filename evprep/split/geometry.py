@@ -20,14 +20,27 @@ from __future__ import annotations
 
 import fnmatch
 from dataclasses import dataclass
+from enum import IntEnum
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from evprep.errors import SplitError
+from evprep.manifest import Role, Split
 
-TRAIN, TEST, REMOVED = 0, 1, -1
-DATABASE, QUERY = 0, 1
+
+class SplitLabel(IntEnum):
+    """The builder's label of a bin: its split, or removed by the buffer (never written to a file)."""
+
+    TRAIN = 0
+    TEST = 1
+    REMOVED = -1
+
+    @property
+    def split(self) -> Split:
+        if self is SplitLabel.REMOVED:
+            raise ValueError("a removed bin has no split")
+        return Split.TRAIN if self is SplitLabel.TRAIN else Split.TEST
 
 
 def cell_keys(easting: np.ndarray, northing: np.ndarray, cell_m: float) -> np.ndarray:
@@ -47,9 +60,8 @@ def choose_test_cells(cells: np.ndarray, test_fraction: float, seed: int) -> tup
         return unique, np.ones(len(unique), bool)
     if len(unique) < 2:
         raise SplitError(
-            f"all {len(cells)} bins fall into {len(unique)} cell(s): no train/test split is possible "
-            "(use a smaller --cell)"
-        )
+            f"all {len(cells)} bins fall into {len(unique)} cell(s): no train/test split is possible",
+            fix="smaller_cell")
     order = np.random.default_rng([seed, 0]).permutation(len(unique))
     cum = np.cumsum(counts[order])
     target = test_fraction * len(cells)
@@ -71,25 +83,26 @@ def nearest_distance(points: np.ndarray, others: np.ndarray) -> np.ndarray:
 
 def apply_buffer(xy: np.ndarray, is_test: np.ndarray, buffer_m: float) -> np.ndarray:
     """Split labels (TRAIN, TEST, REMOVED): training bins closer than ``buffer_m`` to a test bin are removed."""
-    labels = np.where(is_test, TEST, TRAIN).astype(np.int8)
+    labels = np.where(is_test, SplitLabel.TEST, SplitLabel.TRAIN).astype(np.int8)
     train = np.flatnonzero(~is_test)
     dist = nearest_distance(xy[train], xy[is_test])
-    labels[train[dist < buffer_m]] = REMOVED
+    labels[train[dist < buffer_m]] = SplitLabel.REMOVED
     return labels
 
 
 def min_train_test_distance(xy: np.ndarray, labels: np.ndarray) -> float:
-    return float(nearest_distance(xy[labels == TEST], xy[labels == TRAIN]).min(initial=np.inf))
+    test, train = labels == SplitLabel.TEST, labels == SplitLabel.TRAIN
+    return float(nearest_distance(xy[test], xy[train]).min(initial=np.inf))
 
 
 def roles_random(labels: np.ndarray, fraction: float, seed: int) -> np.ndarray:
     """Exactly ``round(fraction · n)`` queries among each split's n bins, chosen with the seed."""
     roles = np.zeros(len(labels), np.int8)
     rng = np.random.default_rng([seed, 1])
-    for split in (TRAIN, TEST):
+    for split in (SplitLabel.TRAIN, SplitLabel.TEST):
         members = np.flatnonzero(labels == split)
         n_queries = int(round(fraction * len(members)))
-        roles[rng.permutation(members)[:n_queries]] = QUERY
+        roles[rng.permutation(members)[:n_queries]] = Role.QUERY
     return roles
 
 
@@ -105,18 +118,18 @@ def roles_by_recording(recording_of_bin: np.ndarray, names: list[str], pattern: 
 
 def positives(xy: np.ndarray, labels: np.ndarray, roles: np.ndarray, lambda_m: float, phi_m: float) -> np.ndarray:
     """True for database bins and for queries with a database bin of their split within λ (train) / φ (test)."""
-    has = roles == DATABASE
-    for split, radius in ((TRAIN, lambda_m), (TEST, phi_m)):
-        q = np.flatnonzero((labels == split) & (roles == QUERY))
-        db = (labels == split) & (roles == DATABASE)
+    has = roles == Role.DATABASE
+    for split, radius in ((SplitLabel.TRAIN, lambda_m), (SplitLabel.TEST, phi_m)):
+        q = np.flatnonzero((labels == split) & (roles == Role.QUERY))
+        db = (labels == split) & (roles == Role.DATABASE)
         has[q] = nearest_distance(xy[q], xy[db]) <= radius
     return has
 
 
 @dataclass(frozen=True)
 class SplitResult:
-    labels: np.ndarray  # TRAIN / TEST / REMOVED per bin
-    roles: np.ndarray  # DATABASE / QUERY per bin (meaningless where REMOVED)
+    labels: np.ndarray  # SplitLabel per bin
+    roles: np.ndarray  # Role per bin (meaningless where REMOVED)
     has_positive: np.ndarray
     cells: np.ndarray  # (m, 2) cells holding bins
     cell_is_test: np.ndarray
@@ -151,9 +164,9 @@ def split_bins(
     _, inverse = np.unique(cells, axis=0, return_inverse=True)
     is_test = cell_is_test[inverse.ravel()]
     labels = apply_buffer(xy, is_test, buffer_m)
-    if test_fraction < 1.0 and not (labels == TRAIN).any():
-        raise SplitError(f"the {buffer_m:g} m buffer around the test cells removes every training bin "
-                         "(use a larger --cell or a smaller --test-fraction)")
+    if test_fraction < 1.0 and not (labels == SplitLabel.TRAIN).any():
+        raise SplitError(f"the {buffer_m:g} m buffer around the test cells removes every training bin",
+                         fix="larger_cell")
     kind, fraction, pattern = queries
     roles = (roles_random(labels, fraction, seed) if kind == "random"
              else roles_by_recording(np.asarray(recording_of_bin), recording_names, pattern))

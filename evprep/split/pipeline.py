@@ -21,17 +21,17 @@ import pandas as pd
 from tqdm import tqdm
 
 from evprep import __version__
-from evprep.errors import ConfigError, EvprepError, SplitError
+from evprep.errors import ConfigError, InputError, OutputError, OutputExistsError, SplitError
 from evprep.events import EventChunk
 from evprep.geo import LOCAL_CRS, PoseTrack, path_length, project_wgs84
-from evprep.manifest import FORMAT_VERSION, MANIFEST_FORMAT, MANIFEST_NAME, SPLITS, sha256_file, write_manifest
+from evprep.manifest import FORMAT_VERSION, MANIFEST_FORMAT, MANIFEST_NAME, Role, Split, sha256_file, write_manifest
 from evprep.recording import Recording
 from evprep.shards import ShardInfo, ShardWriter, shard_groups, shard_name
 from evprep.split.binning import DROP_REASONS, RecordingBins, bin_recording
 from evprep.split.config import SplitConfig
-from evprep.split.geometry import QUERY, REMOVED, TEST, TRAIN, recordings_matching, split_bins
+from evprep.split.geometry import SplitLabel, recordings_matching, split_bins
 
-OUTPUT_ENTRIES = (MANIFEST_NAME, "stats.csv", "train", "test", "split.png")
+OUTPUT_ENTRIES = (MANIFEST_NAME, "stats.csv", *Split, "split.png")
 
 
 @dataclass(frozen=True)
@@ -66,7 +66,7 @@ def _open_all(paths: Sequence[Path]) -> list[Recording]:
     try:
         for path in paths:
             if Path(path).is_dir():
-                raise EvprepError("is a folder, expected a recording file (.h5)", path=path)
+                raise InputError("is a folder, expected a recording file (.h5)", path=path)
             rec = Recording(path)
             recs.append(rec)
             if len(rec.poses()) == 0:
@@ -106,16 +106,15 @@ def shared_tracks(recs: Sequence[Recording]) -> tuple[str, dict[str, PoseTrack]]
 
 def prepare_output(output: Path, overwrite: bool) -> None:
     if output.exists() and not output.is_dir():
-        raise EvprepError("exists and is not a folder", path=output)
+        raise OutputError("exists and is not a folder", path=output)
     if output.is_dir() and any(output.iterdir()):
         if not overwrite:
-            raise EvprepError("output folder is not empty (use --overwrite to replace a shard directory)",
-                              path=output)
+            raise OutputExistsError("output folder is not empty", path=output, fix="overwrite_shards")
         foreign = sorted(p.name for p in output.iterdir() if p.name not in OUTPUT_ENTRIES
                          and not p.name.endswith(".partial"))
         if foreign:
-            raise EvprepError(f"--overwrite only replaces shard directories; it holds other files ({foreign[0]})",
-                              path=output)
+            raise OutputError(f"holds files that are not part of a shard directory ({foreign[0]})", path=output,
+                              fix="overwrite_foreign")
 
 
 def _clear_output(output: Path) -> None:
@@ -165,9 +164,9 @@ def _build(recs: list[Recording], output: Path, cfg: SplitConfig, *, overwrite: 
     if rule.kind == "glob":
         matched = recordings_matching(names, rule.pattern)
         if not matched:
-            raise ConfigError(f"--queries {rule.pattern!r} matches none of the recordings ({', '.join(names)})")
+            raise ConfigError(f"queries {rule.pattern!r} matches none of the recordings ({', '.join(names)})")
         if len(matched) == len(names):
-            raise ConfigError(f"--queries {rule.pattern!r} matches every recording: no database would be left")
+            raise ConfigError(f"queries {rule.pattern!r} matches every recording: no database would be left")
     crs, tracks = shared_tracks(recs)
     prepare_output(output, overwrite)
     use_frames = cfg.frames and all(r.n_frames > 0 for r in recs)
@@ -184,15 +183,14 @@ def _build(recs: list[Recording], output: Path, cfg: SplitConfig, *, overwrite: 
     table["split"] = result.labels
     table["role"] = result.roles
     table["has_positive"] = result.has_positive
-    test = table[table["split"] == TEST]
-    if not (test["role"] == QUERY).any() or (test["role"] == QUERY).all():
-        what = "queries" if not (test["role"] == QUERY).any() else "database bins"
-        raise SplitError(f"the test split ({len(test)} bins) has no {what}; use more data, a larger "
-                         "--test-fraction or another --queries rule")
+    test_queries = table.loc[table["split"] == SplitLabel.TEST, "role"] == Role.QUERY
+    if not test_queries.any() or test_queries.all():
+        what = "queries" if not test_queries.any() else "database bins"
+        raise SplitError(f"the test split ({len(test_queries)} bins) has no {what}", fix="test_roles")
 
     output.mkdir(parents=True, exist_ok=True)
     _clear_output(output)
-    kept = table[table["split"] != REMOVED].sort_values(["split", "rec", "t_start"], kind="stable")
+    kept = table[table["split"] != SplitLabel.REMOVED].sort_values(["split", "rec", "t_start"], kind="stable")
     kept = kept.reset_index(drop=True)
     kept["id"] = np.arange(len(kept), dtype=np.int64)
     shards = _write_shards(recs, kept, output, cfg, sensor_size, use_frames, progress)
@@ -251,7 +249,7 @@ def _recording_facts(recs: list[Recording], tracks: dict[str, PoseTrack], all_bi
             "events": rec.n_events,
             "candidate_bins": rb.candidates,
             "dropped": {k: int(rb.dropped[k]) for k in DROP_REASONS},
-            "buffer_removed": int((mine["split"] == REMOVED).sum()),
+            "buffer_removed": int((mine["split"] == SplitLabel.REMOVED).sum()),
         })
     return facts
 
@@ -293,10 +291,11 @@ def _write_shards(recs: list[Recording], kept: pd.DataFrame, output: Path, cfg: 
     infos: list[ShardInfo] = []
     names = [r.name for r in recs]
     bar = tqdm(total=len(kept), desc="writing shards", unit="bin", disable=not progress)
-    for split_code, split_name in ((TRAIN, SPLITS[0]), (TEST, SPLITS[1])):
+    for label in (SplitLabel.TRAIN, SplitLabel.TEST):
+        split_name = label.split.value
         # Bins come grouped by recording, so one recording's read block is alive at a time (bounded memory).
         blocks: EventBlocks | None = None
-        part = kept[kept["split"] == split_code]
+        part = kept[kept["split"] == label]
         cols = {c: part[c].to_numpy() for c in ("rec", "t_start", "t_end", "ev_lo", "ev_hi", "easting",
                                                   "northing", "lat", "lon", "frame_index", "id", "role",
                                                   "has_positive")}

@@ -19,10 +19,13 @@ import pandas as pd
 from matplotlib.collections import PatchCollection
 from matplotlib.patches import Rectangle
 
+from evprep.atomic import atomic_path
+from evprep.manifest import Role, Split
+
 MARKERS = ("o", "s", "^", "v", "D", "P", "X", "<", ">", "*", "h", "p")
-COLOURS = {("train", 0): "#1f77b4", ("train", 1): "#17becf", ("test", 0): "#d62728", ("test", 1): "#ff9896"}
-LABELS = {("train", 0): "train database", ("train", 1): "train query", ("test", 0): "test database",
-          ("test", 1): "test query"}
+COLOURS = {(Split.TRAIN, Role.DATABASE): "#1f77b4", (Split.TRAIN, Role.QUERY): "#17becf",
+           (Split.TEST, Role.DATABASE): "#d62728", (Split.TEST, Role.QUERY): "#ff9896"}
+LABELS = {key: f"{key[0]} {'database' if key[1] is Role.DATABASE else 'query'}" for key in COLOURS}
 
 
 def plot_split(manifest: dict[str, Any], bins: pd.DataFrame, output: str | os.PathLike[str], *,
@@ -31,17 +34,17 @@ def plot_split(manifest: dict[str, Any], bins: pd.DataFrame, output: str | os.Pa
     output = Path(output)
     fig, ax = plt.subplots(figsize=(9, 9), dpi=120)
     cell = float(manifest["cells"]["cell_m"])
-    for split, colour in (("train", "#1f77b4"), ("test", "#d62728")):
+    for split, colour in ((Split.TRAIN, "#1f77b4"), (Split.TEST, "#d62728")):
         patches = [Rectangle((ix * cell, iy * cell), cell, cell) for ix, iy in manifest["cells"][split]]
         ax.add_collection(PatchCollection(patches, facecolor=colour, alpha=0.08, edgecolor=colour, linewidth=0.6))
     step = max(1, len(bins) // max_points)  # thin huge datasets evenly; the picture stays the same
     shown = bins.iloc[::step]
     recordings = sorted(bins["recording"].unique())
     for r_index, recording in enumerate(recordings):
-        mine = shown[shown["recording"] == recording]
+        of_recording = shown[shown["recording"] == recording]
         marker = MARKERS[r_index % len(MARKERS)]
         for key, colour in COLOURS.items():
-            sel = mine[(mine["split"] == key[0]) & (mine["role"] == key[1])]
+            sel = of_recording[(of_recording["split"] == key[0]) & (of_recording["role"] == key[1])]
             if len(sel):
                 ax.scatter(sel["easting"], sel["northing"], s=8, c=colour, marker=marker, linewidths=0, alpha=0.8)
     # Legend: colours for split/role, marker shapes for recordings (drawn as grey proxies).
@@ -62,18 +65,16 @@ def plot_split(manifest: dict[str, Any], bins: pd.DataFrame, output: str | os.Pa
     ax.legend(loc="best", fontsize=8, markerscale=1.0, framealpha=0.9)
     ax.grid(False)
     fig.tight_layout()
-    tmp = output.with_name(output.name + ".partial")
-    fig.savefig(tmp, format=output.suffix.lstrip(".") or "png")
-    plt.close(fig)
-    os.replace(tmp, output)
+    try:
+        with atomic_path(output) as tmp:
+            fig.savefig(tmp, format=output.suffix.lstrip(".") or "png")
+    finally:
+        plt.close(fig)
     return output
 
 
 def plot_shard_dir(directory: str | os.PathLike[str], output: str | os.PathLike[str]) -> Path:
     from evprep.shards import ShardSet
 
-    shards = ShardSet(directory, verify=False)
-    try:
+    with ShardSet(directory, verify=False) as shards:
         return plot_split(shards.manifest, shards.bins, output)
-    finally:
-        shards.close()

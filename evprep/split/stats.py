@@ -15,7 +15,10 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from evprep.atomic import atomic_path
+from evprep.manifest import Role, Split
 from evprep.split.binning import DROP_REASONS
+from evprep.split.geometry import SplitLabel
 
 PAPER_COLUMNS = ("total", "db_train", "q_train", "db_test", "q_test", "random_negatives", "hard_negatives")
 COLUMNS = (
@@ -24,17 +27,19 @@ COLUMNS = (
 )
 
 
-def _split_code(split: pd.Series) -> np.ndarray:
-    # Bins tables carry the split as text ("train"/"test"); the builder's working table as 0/1.
+def _split_names(split: pd.Series) -> np.ndarray:
+    # Bins tables carry the split as text ("train"/"test"); the builder's working table as SplitLabel codes.
     if split.dtype == object or pd.api.types.is_string_dtype(split):
-        return np.where(split.to_numpy() == "test", 1, 0)
-    return split.to_numpy()
+        return split.to_numpy()
+    codes = split.to_numpy()
+    return np.select([codes == SplitLabel.TRAIN, codes == SplitLabel.TEST], [Split.TRAIN.value, Split.TEST.value], "")
 
 
 def stats_from_parts(manifest: dict[str, Any], bins: pd.DataFrame) -> pd.DataFrame:
     """The table from a manifest and a bins table (columns recording, split, role, has_positive, n_events)."""
-    split = _split_code(bins["split"])
-    role = bins["role"].to_numpy()
+    split = _split_names(bins["split"])
+    train, test = split == Split.TRAIN, split == Split.TEST
+    query, database = bins["role"].to_numpy() == Role.QUERY, bins["role"].to_numpy() == Role.DATABASE
     has = bins["has_positive"].to_numpy().astype(bool)
     n_events = (bins["n_events"].to_numpy() if "n_events" in bins
                 else (bins["ev_hi"] - bins["ev_lo"]).to_numpy())
@@ -42,23 +47,22 @@ def stats_from_parts(manifest: dict[str, Any], bins: pd.DataFrame) -> pd.DataFra
     thresholds = manifest["thresholds"]
     rows = []
     for facts in manifest["recordings"]:
-        mine = rec == facts["name"]
-        q_train = mine & (split == 0) & (role == 1)
-        q_test = mine & (split == 1) & (role == 1)
-        total = int(mine.sum())
+        this = rec == facts["name"]
+        q_train, q_test = this & train & query, this & test & query
+        total = int(this.sum())
         rows.append({
             "recording": facts["name"],
             "total": total,
-            "db_train": int((mine & (split == 0) & (role == 0)).sum()),
+            "db_train": int((this & train & database).sum()),
             "q_train": int(q_train.sum()),
-            "db_test": int((mine & (split == 1) & (role == 0)).sum()),
+            "db_test": int((this & test & database).sum()),
             "q_test": int(q_test.sum()),
             "random_negatives": int(thresholds["random_negatives"]),
             "hard_negatives": int(thresholds["hard_negatives"]),
             "duration_s": float(facts["duration_s"]),
             "distance_m": float(facts["distance_m"]),
             "events": int(facts["events"]),
-            "mean_events_per_bin": float(n_events[mine].mean()) if total else 0.0,
+            "mean_events_per_bin": float(n_events[this].mean()) if total else 0.0,
             **{f"dropped_{r}": int(facts["dropped"].get(r, 0)) for r in DROP_REASONS},
             "buffer_removed": int(facts["buffer_removed"]),
             "q_train_without_positive": int((q_train & ~has).sum()),
@@ -81,19 +85,15 @@ def shard_stats(directory: str | os.PathLike[str]) -> pd.DataFrame:
     """The table of a shard directory (reads the manifest and the bins tables; checksums are verify's job)."""
     from evprep.shards import ShardSet
 
-    shards = ShardSet(Path(directory), verify=False)
-    try:
+    with ShardSet(Path(directory), verify=False) as shards:
         return stats_from_parts(shards.manifest, shards.bins)
-    finally:
-        shards.close()
 
 
 def write_stats(table: pd.DataFrame, path: str | os.PathLike[str]) -> Path:
-    """CSV, written under a temporary name and renamed."""
+    """CSV, published atomically."""
     path = Path(path)
-    tmp = path.with_name(path.name + ".partial")
-    table.to_csv(tmp, index=False, float_format="%.3f")
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        table.to_csv(tmp, index=False, float_format="%.3f")
     return path
 
 
@@ -114,7 +114,7 @@ def shard_dir_summary(directory: str | os.PathLike[str]) -> dict[str, Any]:
         "has_frames": m.get("has_frames", False),
         "config": m.get("config", {}),
         "thresholds": m["thresholds"],
-        "shards": {split: sum(1 for s in m["shards"] if s["split"] == split) for split in ("train", "test")},
+        "shards": {split.value: sum(1 for s in m["shards"] if s["split"] == split) for split in Split},
         "bytes": sum(int(s.get("bytes", 0)) for s in m["shards"]),
         "counts": c,
         "guarantee": g,

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from evprep.errors import EvprepError
+from evprep.errors import ConfigError
 from evprep.events import EventChunk
 from evprep.synth.traverse import ORIGIN_CRS, Traversal, TraversalSpec
 from evprep.synth.world import CameraModel, Town
@@ -104,7 +104,7 @@ class Written:
 
 def plan(preset: str, seed: int) -> tuple[Preset, list[TraversalSpec]]:
     if preset not in PRESETS:
-        raise EvprepError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+        raise ConfigError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     p = PRESETS[preset]
     specs = [TraversalSpec(t.name, condition=t.condition, seed=seed * 1000 + t.seed,
                            start_time_us=DAY_START_US + int(t.hour * 3600e6), distance_m=p.distance_m,
@@ -118,7 +118,7 @@ def parse_formats(text: str) -> tuple[str, ...]:
     """``mvsec,ddd17`` → ("mvsec", "ddd17"); unknown or missing names are refused."""
     names = tuple(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
     if not names or any(n not in FORMATS for n in names):
-        raise EvprepError(f"--formats expects a comma-separated list of {', '.join(FORMATS)}, got {text!r}")
+        raise ConfigError(f"expected a comma-separated list of {', '.join(FORMATS)}, got {text!r}", where="formats")
     return names
 
 
@@ -132,7 +132,7 @@ def write_sample(out_dir: Path, preset: str = "quickstart", seed: int = 7, forma
     p, specs = plan(preset, seed)
     for fmt in formats:
         if fmt not in FORMATS:
-            raise EvprepError(f"unknown format {fmt!r}; choose from {', '.join(FORMATS)}")
+            raise ConfigError(f"unknown format {fmt!r}; choose from {', '.join(FORMATS)}")
     out_dir.mkdir(parents=True, exist_ok=True)
     jobs = max(1, min(jobs, len(specs)))
     args = [(out_dir, p.loop_m, seed, spec, tuple(formats)) for spec in specs]

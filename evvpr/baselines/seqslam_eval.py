@@ -15,6 +15,7 @@ from tqdm import tqdm
 from evprep.atomic import write_text_atomic
 from evprep.errors import ConfigError, ShardError
 from evprep.export import count_image
+from evprep.manifest import Role
 from evprep.shards import ShardSet
 from evvpr.baselines.seqslam import SeqSLAMConfig, seqslam_rank
 from evvpr.evaluate import RecallTable, ranked_recall_table, split_rows
@@ -60,10 +61,9 @@ def evaluate_seqslam(shards: ShardSet, split: str, config: SeqSLAMConfig, *, sou
     if source not in ("frames", "events"):
         raise ConfigError(f"unknown input {source!r}; choose frames or events")
     if source == "frames" and not shards.has_frames:
-        raise ShardError("the shards have no intensity frames (split with --frames); use --input events",
-                         path=shards.directory)
+        raise ShardError("the shards have no intensity frames", path=shards.directory, fix="seqslam_frames")
     bins = shards.bins
-    db_rows, q_rows = split_rows(bins, split, 0), split_rows(bins, split, 1)
+    db_rows, q_rows = split_rows(bins, split, Role.DATABASE), split_rows(bins, split, Role.QUERY)
     if len(db_rows) == 0 or len(q_rows) == 0:
         raise ShardError(f"the {split} split has {len(db_rows)} database and {len(q_rows)} query bins; "
                          "evaluation needs both", path=shards.directory)

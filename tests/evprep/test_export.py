@@ -95,7 +95,7 @@ def test_export_frames_and_refusals(tiny: Path, tmp_path: Path):
     assert cv2.imread(str(first), cv2.IMREAD_UNCHANGED).shape == (48, 64)
     again = runner.invoke(main, ["export", "vg", str(tiny), "-o", str(out), "-q"])
     assert again.exit_code == 1
-    assert again.output == f"Error: {out}: output exists; pass --overwrite to replace it\n"
+    assert again.output == f"Error: {out}: output exists (use --overwrite to replace it)\n"
     missing = runner.invoke(main, ["export", "vg", str(tmp_path / "nope"), "-o", str(tmp_path / "x")])
     assert missing.output == f"Error: {tmp_path / 'nope'}: no such shard directory\n"
 

@@ -6,7 +6,7 @@ import pytest
 
 from evprep.atomic import partial_path
 from evprep.codecs import CODECS
-from evprep.errors import EvprepError, FormatError
+from evprep.errors import EvprepError, FormatError, OutputExistsError
 from evprep.events import EventChunk, ms_to_idx
 from evprep.geo import track_from_wgs84
 from evprep.recording import FORMAT_NAME, Recording, RecordingWriter
@@ -84,8 +84,9 @@ def test_a_stale_partial_file_is_replaced(tmp_path):
 
 def test_existing_output_is_refused_without_overwrite(tmp_path):
     out = write(tmp_path / "r.h5", events())
-    with pytest.raises(EvprepError, match=r"r\.h5: output exists \(use --overwrite to replace it\)"):
+    with pytest.raises(OutputExistsError, match=r"r\.h5: output exists$") as err:
         RecordingWriter(out, sensor_size=(346, 260), source_format="t")
+    assert err.value.fix == "overwrite"
 
 
 def test_events_must_be_appended_in_time_order(tmp_path):

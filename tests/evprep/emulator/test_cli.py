@@ -181,7 +181,7 @@ def test_corrupt_image_is_skipped_and_counted(folder: Path, tmp_path: Path) -> N
     (["--frame-rate", "30", "--pos-thres", "0"], "Error: pos_thres must be a positive number of ln units, got 0.0"),
     (["--frame-rate", "30", "--photoreceptor-noise", "--shot-noise-rate-hz", "0"],
      "Error: photoreceptor noise needs shot_noise_rate_hz > 0 (its target rate) and cutoff_hz > 0 (its filter)"),
-    (["--frame-rate", "-5"], "Error: --frame-rate must be positive, got -5.0"),
+    (["--frame-rate", "-5"], "Error: frame rate must be positive, got -5.0 (--frame-rate)"),
 ])
 def test_bad_options(folder: Path, tmp_path: Path, extra: list[str], message: str) -> None:
     code, output = run("emulate", folder, "-o", tmp_path / "o.h5", *extra)

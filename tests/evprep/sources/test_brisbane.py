@@ -5,6 +5,7 @@ import pytest
 from click.testing import CliRunner
 
 from evprep.cli import main
+from evprep.cli.common import error_line
 from evprep.convert import convert
 from evprep.errors import FormatError, SourceError
 from evprep.events import EventChunk
@@ -194,7 +195,7 @@ def test_offset_that_leaves_no_overlap(tmp_path):
     with pytest.raises(SourceError) as err:
         src.poses()
     t_first, t_last = (camera_t[[0, -1]] + 3_600_000_000) / 1e6
-    assert str(err.value) == (
+    assert error_line(err.value) == (
         f"{nmea}: the GPS fixes shifted by +3600.00 s (--gps-offset) span {t_first:.2f}–{t_last:.2f} s and do not "
         f"overlap the events ({ev.t[0] / 1e6:.2f}–{ev.t[-1] / 1e6:.2f} s); check --gps-offset"
     )

@@ -6,6 +6,7 @@ import pytest
 from click.testing import CliRunner
 
 from evprep.cli import main
+from evprep.cli.common import error_line
 from evprep.convert import convert
 from evprep.errors import ConfigError, FormatError, SourceError
 from evprep.events import EventChunk
@@ -160,7 +161,7 @@ def test_no_positions(tmp_path):
     path = write_dsec_events(tmp_path / "events.h5", make_events(100))
     with pytest.raises(SourceError) as err:
         H5EventsSource(path).poses()
-    assert str(err.value) == (
+    assert error_line(err.value) == (
         f"{path}: no positions: DSEC event files carry none; give --poses CSV with timestamp_us,latitude,longitude "
         "or timestamp_us,easting,northing"
     )

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 from rosbags.rosbag1 import Reader, Writer
 
+from evprep.cli.common import error_line
 from evprep.convert import convert
 from evprep.errors import FormatError, SourceError
 from evprep.events import EventChunk
@@ -199,5 +200,6 @@ def test_hdf5_round_trip(tmp_path):
 def test_hdf5_without_gt_is_refused(tmp_path):
     case = make_case(n_events=10)
     data, _ = write_mvsec_hdf5(tmp_path / "s_data.hdf5", tmp_path / "s_gt.hdf5", case.events, case.poses)
-    with pytest.raises(SourceError, match=r"carry no GPS; give the matching _gt\.hdf5 with --gt"):
+    with pytest.raises(SourceError, match=r"s_data\.hdf5: MVSEC HDF5 files carry no GPS$") as err:
         open_mvsec(data, None).poses()
+    assert error_line(err.value).endswith("carry no GPS; give the matching _gt.hdf5 with --gt")

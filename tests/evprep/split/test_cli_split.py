@@ -75,7 +75,8 @@ def test_overwrite_replaces_a_shard_directory(recordings: list[Path], tmp_path: 
     (out / "notes.txt").write_text("mine")
     code, output = run("split", *map(str, recordings), "-o", str(out), *HAND_FLAGS, "--overwrite")
     assert code == 1
-    assert output == f"Error: {out}: --overwrite only replaces shard directories; it holds other files (notes.txt)\n"
+    assert output == (f"Error: {out}: holds files that are not part of a shard directory (notes.txt); --overwrite "
+                      "only replaces shard directories\n")
 
 
 def test_config_file_with_flag_overrides(recordings: list[Path], tmp_path: Path) -> None:
@@ -165,9 +166,9 @@ def test_contradicting_options(recordings: list[Path], tmp_path: Path, flags: li
 
 def test_query_glob_must_match_some_but_not_all(recordings: list[Path], tmp_path: Path) -> None:
     code, output = run("split", *map(str, recordings), "-o", str(tmp_path / "o"), "--queries", "night*")
-    assert (code, output) == (1, "Error: --queries 'night*' matches none of the recordings (a, b)\n")
+    assert (code, output) == (1, "Error: queries 'night*' matches none of the recordings (a, b)\n")
     code, output = run("split", *map(str, recordings), "-o", str(tmp_path / "o"), "--queries", "*")
-    assert (code, output) == (1, "Error: --queries '*' matches every recording: no database would be left\n")
+    assert (code, output) == (1, "Error: queries '*' matches every recording: no database would be left\n")
 
 
 def test_a_split_that_leaves_the_test_set_empty(recordings: list[Path], tmp_path: Path) -> None:

@@ -10,12 +10,9 @@ import numpy as np
 import pytest
 
 from evprep.errors import SplitError
+from evprep.manifest import Role, Split
 from evprep.split.geometry import (
-    DATABASE,
-    QUERY,
-    REMOVED,
-    TEST,
-    TRAIN,
+    SplitLabel,
     apply_buffer,
     cell_keys,
     choose_test_cells,
@@ -24,6 +21,19 @@ from evprep.split.geometry import (
     roles_random,
     split_bins,
 )
+
+TRAIN, TEST, REMOVED = SplitLabel.TRAIN, SplitLabel.TEST, SplitLabel.REMOVED
+DATABASE, QUERY = Role.DATABASE, Role.QUERY
+
+
+def test_enums_keep_the_values_written_to_files() -> None:
+    assert [int(r) for r in Role] == [0, 1] and [str(s) for s in Split] == ["train", "test"]
+    assert f"{Split.TEST}/shard-00000.h5" == "test/shard-00000.h5"
+    assert SplitLabel.TRAIN.split is Split.TRAIN and SplitLabel.TEST.split is Split.TEST
+    with pytest.raises(ValueError, match="no split"):
+        _ = SplitLabel.REMOVED.split
+    # Arrays of codes compare with the enums as with the bare numbers they replace.
+    assert (np.array([0, 1, 1], np.int8) == Role.QUERY).tolist() == [False, True, True]
 
 
 def brute_min_distance(a: np.ndarray, b: np.ndarray) -> float:

@@ -25,7 +25,7 @@ def test_presets_plan_distinct_traversals_at_plausible_hours():
 
 def test_parse_formats_keeps_order_and_refuses_unknown_names():
     assert parse_formats("ddd17, mvsec,ddd17") == ("ddd17", "mvsec")
-    with pytest.raises(EvprepError, match=r"^--formats expects a comma-separated list of mvsec, ddd17, robotcar, "
+    with pytest.raises(EvprepError, match=r"^formats: expected a comma-separated list of mvsec, ddd17, robotcar, "
                                           r"brisbane, got 'mvsec,hdf5'$"):
         parse_formats("mvsec,hdf5")
     with pytest.raises(EvprepError, match=r"got ' , '$"):
@@ -36,7 +36,7 @@ def test_synth_cli_refuses_unknown_preset_and_format(tmp_path):
     runner = CliRunner()
     res = runner.invoke(main, ["synth", "-o", str(tmp_path), "--formats", "mvsec,rosbag"])
     assert res.exit_code == 1
-    assert res.output == ("Error: --formats expects a comma-separated list of mvsec, ddd17, robotcar, brisbane, "
+    assert res.output == ("Error: formats: expected a comma-separated list of mvsec, ddd17, robotcar, brisbane, "
                           "got 'mvsec,rosbag'\n")
     res = runner.invoke(main, ["synth", "-o", str(tmp_path), "--preset", "huge"])
     assert res.exit_code == 2 and "'huge' is not one of" in res.output
