@@ -10,12 +10,9 @@ from evprep.cli.common import ErrorReportingGroup, quiet_option
 
 
 def _size(text: str) -> tuple[int, int]:
-    from evprep.errors import ConfigError
+    from evprep.config_tools import parse_size
 
-    parts = text.lower().split("x")
-    if len(parts) != 2 or not all(p.isdigit() and int(p) > 0 for p in parts):
-        raise ConfigError(f"expected WIDTHxHEIGHT, e.g. 32x24, got {text!r}", where="--size")
-    return int(parts[0]), int(parts[1])
+    return parse_size(text, where="--size")
 
 
 @click.group("baseline", cls=ErrorReportingGroup)

@@ -1,58 +1,92 @@
 """Run configuration: frozen dataclasses per section, loaded from TOML with ``--set section.key=value`` overrides.
 
+Each section checks itself when it is built (evprep.config_tools): a wrong type, a choice outside its
+``Literal``, a non-finite or out-of-range number is a ConfigError naming ``section.key``; an unknown key
+lists the section's keys. To add a key, add a typed field with its default to its section.
+
 Values that the shard manifest provides (λ, δ, φ and the mining sizes) default to ``None`` here and are
 filled from the manifest by :func:`resolve_from_manifest`, so the saved ``config.toml`` of a run is complete.
 """
 
 from __future__ import annotations
 
-import math
 import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar, Literal, get_args
 
+from evprep.config_tools import at_least, check_fields, from_mapping, load_toml, parse_size, positive, require
 from evprep.errors import ConfigError
 
-REPRESENTATIONS = ("est", "est-fixed", "evg", "ef", "4ch", "frames")
-BACKBONES = ("resnet18", "resnet34", "resnet50", "vgg16", "alexnet")
+Representation = Literal["est", "est-fixed", "evg", "ef", "4ch", "frames"]
+Backbone = Literal["resnet18", "resnet34", "resnet50", "vgg16", "alexnet"]
+REPRESENTATIONS: tuple[str, ...] = get_args(Representation)
+BACKBONES: tuple[str, ...] = get_args(Backbone)
 
 
 @dataclass(frozen=True)
 class ModelConfig:
-    representation: str = "est"
+    SECTION: ClassVar[str] = "model"
+
+    representation: Representation = "est"
     channels: int = 9  # C time channels of the voxel grids [ref]
-    est_init: str = "exact"  # kernel start: "exact" trilinear (instant) or "regression" onto it (the reference)
-    est_kernel: str = "table"  # "table" (fast, interpolated MLP table) or "direct" (MLP per event and channel)
+    # kernel start: "exact" trilinear (instant) or "regression" onto it (the reference)
+    est_init: Literal["exact", "regression"] = "exact"
+    # "table" (fast, interpolated MLP table) or "direct" (MLP per event and channel)
+    est_kernel: Literal["table", "direct"] = "table"
     est_table_size: int = 256  # table entries per channel spacing 1/(C-1) of the fast EST (see est.py)
     # Input geometry: "reference" = the EST reference (centre square crop, nearest resize to 224×224);
-    # otherwise crop ("none", "center-square" or "HxW", centred) then resize ("none" or "HxW").
-    input: str = "reference"
+    # otherwise ("custom") crop ("none", "center-square" or "WxH", centred) then resize ("none" or "WxH").
+    input: Literal["reference", "custom"] = "reference"
     crop: str = "none"
     resize: str = "none"
-    resize_mode: str = "nearest"
-    normalize: str = "none"  # per-sample scaling of the network input: "none" [ref] or "rms" (root mean square)
-    backbone: str = "resnet34"
-    backbone_cut: str = "layer4"  # last ResNet stage kept: "layer4" [paper] or "layer3" (stride 16, small inputs)
+    resize_mode: Literal["nearest", "bilinear"] = "nearest"
+    # per-sample scaling of the network input: "none" [ref] or "rms" (root mean square)
+    normalize: Literal["none", "rms"] = "none"
+    backbone: Backbone = "resnet34"
+    # last ResNet stage kept: "layer4" [paper] or "layer3" (stride 16, small inputs)
+    backbone_cut: Literal["layer4", "layer3"] = "layer4"
     weights: str = ""  # local torchvision state_dict file; empty = random init (weights=None)
     clusters: int = 64  # NetVLAD K [ref]
+
+    def __post_init__(self) -> None:
+        check_fields(self, self.SECTION)
+        if self.crop not in ("none", "center-square"):
+            parse_size(self.crop, where="model.crop")
+        if self.resize != "none":
+            parse_size(self.resize, where="model.resize")
+        require(self.channels >= 2, f"needs at least 2 time channels, got {self.channels}", "model.channels")
+        positive(self, ("clusters", "est_table_size"), self.SECTION)
 
 
 @dataclass(frozen=True)
 class MiningConfig:
+    SECTION: ClassVar[str] = "mining"
+
     lambda_m: float | None = None  # potential positives within λ (manifest)
     delta_m: float | None = None  # negatives beyond δ (manifest)
     random_negatives: int | None = None  # n_sample (manifest)
     hard_negatives: int | None = None  # n_neg (manifest)
     margin: float = 0.1
-    distance: str = "l2"  # distance in the loss: "l2" (the paper's eq. 12) or "squared" (the original NetVLAD)
-    violation: str = "squared"  # distance of the margin test d(q,n) <= d(q,p) + m: "squared" (eq. 11) or "l2"
+    distance: Literal["l2", "squared"] = "l2"  # distance in the loss: "l2" (the paper's eq. 12) or "squared" (NetVLAD)
+    # distance of the margin test d(q,n) <= d(q,p) + m: "squared" (eq. 11) or "l2"
+    violation: Literal["l2", "squared"] = "squared"
     cache_refresh: int = 1000  # training queries between descriptor-cache refreshes
+
+    def __post_init__(self) -> None:
+        check_fields(self, self.SECTION)
+        for key in ("lambda_m", "delta_m"):
+            value = getattr(self, key)
+            require(value is None or value > 0, f"must be a positive number of metres, got {value}", f"mining.{key}")
+        positive(self, ("cache_refresh", "random_negatives", "hard_negatives"), self.SECTION)
+        at_least(self, 0, ("margin",), self.SECTION)
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    optimizer: str = "adam"
+    SECTION: ClassVar[str] = "train"
+
+    optimizer: Literal["adam", "sgd"] = "adam"
     lr: float = 1e-4
     momentum: float = 0.9
     weight_decay: float = 0.0
@@ -63,7 +97,8 @@ class TrainConfig:
     batch_size: int = 4  # triplet tuples per step
     max_steps: int = 0  # 0 = no limit (total optimiser steps; for smoke runs and tests)
     patience: int = 10  # epochs without a better validation R@5 before stopping; 0 = never stop early
-    validation: str = "train-holdout"  # "train-holdout" (a fraction of training queries) or "test"
+    # "train-holdout" (a fraction of training queries) or "test"
+    validation: Literal["train-holdout", "test"] = "train-holdout"
     val_fraction: float = 0.1
     grad_clip: float = 0.0  # max gradient norm; 0 = no clipping
     augment_shift_px: int = 0  # training bins translated by up to ± this many sensor pixels; 0 = off
@@ -78,13 +113,35 @@ class TrainConfig:
     kmeans_per_bin: int = 100
     tensorboard: bool = False
 
+    def __post_init__(self) -> None:
+        check_fields(self, self.SECTION)
+        positive(self, ("epochs", "batch_size", "lr", "cache_batch_size", "log_every", "kmeans_per_bin",
+                        "kmeans_samples", "lr_step_epochs"), self.SECTION)
+        at_least(self, 0, ("augment_shift_px", "momentum", "weight_decay", "lr_gamma", "queries_per_epoch",
+                           "max_steps", "patience", "grad_clip", "seed", "num_workers", "checkpoint_every"),
+                 self.SECTION)
+        for key in ("augment_drop", "val_fraction"):
+            value = getattr(self, key)
+            require(0.0 <= value < 1.0, f"must be in [0, 1), got {value}", f"train.{key}")
+
 
 @dataclass(frozen=True)
 class EvalConfig:
+    SECTION: ClassVar[str] = "eval"
+
     phi_m: float | None = None  # true positive within φ (manifest)
     recall_n: tuple[int, ...] = (1, 5, 10, 20)
-    no_positive: str = "keep"  # queries without a database bin within φ: "keep" (count as misses) or "drop"
+    # queries without a database bin within φ: "keep" (count as misses) or "drop"
+    no_positive: Literal["keep", "drop"] = "keep"
     batch_size: int = 16
+
+    def __post_init__(self) -> None:
+        check_fields(self, self.SECTION)
+        require(self.phi_m is None or self.phi_m > 0, f"must be a positive number of metres, got {self.phi_m}",
+                "eval.phi_m")
+        require(bool(self.recall_n) and all(n >= 1 for n in self.recall_n), "expected a list of positive integers",
+                "eval.recall_n")
+        positive(self, ("batch_size",), self.SECTION)
 
 
 @dataclass(frozen=True)
@@ -106,104 +163,22 @@ def _section_dict(section: Any) -> dict[str, Any]:
     return out
 
 
-def parse_size(text: str, what: str) -> tuple[int, int] | None:
-    """``"HxW"`` → (H, W); ``"none"`` → None."""
-    if text == "none":
-        return None
-    parts = text.lower().split("x")
-    if len(parts) != 2 or not all(p.isdigit() and int(p) > 0 for p in parts):
-        raise ConfigError(f"expected 'none' or HEIGHTxWIDTH such as 224x224, got {text!r}", where=what)
-    return int(parts[0]), int(parts[1])
-
-
-def _check(config: Config) -> Config:
-    m, mi, t, e = config.model, config.mining, config.train, config.eval
-    choices = {
-        "model.representation": (m.representation, REPRESENTATIONS),
-        "model.backbone": (m.backbone, BACKBONES),
-        "model.backbone_cut": (m.backbone_cut, ("layer4", "layer3")),
-        "model.est_kernel": (m.est_kernel, ("table", "direct")),
-        "model.est_init": (m.est_init, ("exact", "regression")),
-        "model.input": (m.input, ("reference", "custom")),
-        "model.resize_mode": (m.resize_mode, ("nearest", "bilinear")),
-        "model.normalize": (m.normalize, ("none", "rms")),
-        "mining.distance": (mi.distance, ("l2", "squared")),
-        "mining.violation": (mi.violation, ("l2", "squared")),
-        "train.optimizer": (t.optimizer, ("adam", "sgd")),
-        "train.validation": (t.validation, ("train-holdout", "test")),
-        "eval.no_positive": (e.no_positive, ("keep", "drop")),
-    }
-    for key, (value, allowed) in choices.items():
-        if value not in allowed:
-            raise ConfigError(f"expected one of {', '.join(allowed)}, got {value!r}", where=key)
-    if m.crop not in ("none", "center-square"):
-        parse_size(m.crop, "model.crop")
-    parse_size(m.resize, "model.resize")
-    if m.channels < 2:
-        raise ConfigError(f"needs at least 2 time channels, got {m.channels}", where="model.channels")
-    positive = {"model.clusters": m.clusters, "model.est_table_size": m.est_table_size,
-                "train.epochs": t.epochs, "train.batch_size": t.batch_size, "train.lr": t.lr,
-                "mining.cache_refresh": mi.cache_refresh, "eval.batch_size": e.batch_size,
-                "train.cache_batch_size": t.cache_batch_size, "train.log_every": t.log_every,
-                "train.kmeans_per_bin": t.kmeans_per_bin, "train.kmeans_samples": t.kmeans_samples}
-    for key, value in positive.items():
-        if not value > 0:
-            raise ConfigError(f"must be positive, got {value}", where=key)
-    if t.augment_shift_px < 0:
-        raise ConfigError(f"must be 0 or more, got {t.augment_shift_px}", where="train.augment_shift_px")
-    if not 0.0 <= t.augment_drop < 1.0:
-        raise ConfigError(f"must be in [0, 1), got {t.augment_drop}", where="train.augment_drop")
-    if not 0.0 <= t.val_fraction < 1.0:
-        raise ConfigError(f"must be in [0, 1), got {t.val_fraction}", where="train.val_fraction")
-    if not e.recall_n or any(n < 1 for n in e.recall_n):
-        raise ConfigError("expected a list of positive integers", where="eval.recall_n")
-    for key, value in (("mining.lambda_m", mi.lambda_m), ("mining.delta_m", mi.delta_m), ("eval.phi_m", e.phi_m)):
-        if value is not None and not (math.isfinite(value) and value > 0):
-            raise ConfigError(f"must be a positive number of metres, got {value}", where=key)
-    return config
-
-
-def _coerce(section: str, key: str, value: Any, current: Any, annotation: str) -> Any:
-    where = f"{section}.{key}"
-    if "tuple" in annotation:
-        if not isinstance(value, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in value):
-            raise ConfigError(f"expected a list of integers, got {value!r}", where=where)
-        return tuple(value)
-    if "bool" in annotation:
-        if not isinstance(value, bool):
-            raise ConfigError(f"expected true or false, got {value!r}", where=where)
-        return value
-    if "float" in annotation:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"expected a number, got {value!r}", where=where)
-        return float(value)
-    if "int" in annotation:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"expected an integer, got {value!r}", where=where)
-        return value
-    if not isinstance(value, str):
-        raise ConfigError(f"expected a string, got {value!r}", where=where)
-    return value
+def size_or_none(text: str, where: str) -> tuple[int, int] | None:
+    """``"WxH"`` → (width, height); ``"none"`` → None (model.crop, model.resize)."""
+    return None if text == "none" else parse_size(text, where=where)
 
 
 def apply_values(config: Config, values: dict[str, Any], origin: str = "config") -> Config:
     """Apply a nested ``{section: {key: value}}`` mapping; unknown names and wrong types are ConfigErrors."""
     sections = {f.name: getattr(config, f.name) for f in fields(config)}
-    updated = dict(sections)
     for section, entries in values.items():
         if section not in sections:
             raise ConfigError(f"unknown section [{section}]; expected one of {', '.join(sections)}", path=origin)
         if not isinstance(entries, dict):
             raise ConfigError(f"[{section}] must be a table", path=origin)
-        known = {f.name: f for f in fields(sections[section])}
-        changes = {}
-        for key, value in entries.items():
-            if key not in known:
-                raise ConfigError(f"unknown key {section}.{key}; expected one of {', '.join(known)}", path=origin)
-            current = getattr(sections[section], key)
-            changes[key] = _coerce(section, key, value, current, str(known[key].type))
-        updated[section] = replace(updated[section], **changes)
-    return _check(Config(**updated))
+        current = sections[section]
+        sections[section] = from_mapping(type(current), entries, base=current, table=section, origin=origin)
+    return Config(**sections)
 
 
 def parse_override(text: str) -> tuple[str, str, Any]:
@@ -223,12 +198,7 @@ def load_config(path: Path | None = None, overrides: tuple[str, ...] | list[str]
     """Defaults ← TOML file ← ``--set`` overrides (later wins)."""
     config = Config()
     if path is not None:
-        try:
-            data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise ConfigError("no such configuration file", path=path) from None
-        except tomllib.TOMLDecodeError as err:
-            raise ConfigError(f"not valid TOML: {err}", path=path) from None
+        data = load_toml(path)
         data.pop("split", None)  # `evprep split`'s table: one pipeline file can hold both (docs/split.md)
         config = apply_values(config, data, origin=str(path))
     nested: dict[str, dict[str, Any]] = {}
@@ -256,8 +226,8 @@ def resolve_from_manifest(config: Config, thresholds: dict[str, Any]) -> Config:
         )
         evaluation = replace(ev, phi_m=ev.phi_m if ev.phi_m is not None else float(thresholds["phi_m"]))
     except KeyError as err:
-        raise ConfigError(f"the shard manifest has no threshold {err.args[0]}; set it with --set") from None
-    return _check(replace(config, mining=mining, eval=evaluation))
+        raise ConfigError(f"the shard manifest has no threshold {err.args[0]}", fix="set") from None
+    return replace(config, mining=mining, eval=evaluation)
 
 
 def _toml_value(value: Any) -> str:
@@ -282,5 +252,5 @@ def to_toml(config: Config) -> str:
 
 
 __all__ = ["BACKBONES", "REPRESENTATIONS", "Config", "EvalConfig", "MiningConfig", "ModelConfig", "TrainConfig",
-           "apply_values", "config_from_dict", "load_config", "parse_override", "parse_size",
-           "resolve_from_manifest", "to_toml"]
+           "apply_values", "config_from_dict", "load_config", "parse_override", "resolve_from_manifest",
+           "size_or_none", "to_toml"]

@@ -15,7 +15,7 @@ from evprep.cli.common import (
     overwrite_option,
     quiet_option,
 )
-from evprep.errors import ConfigError
+from evprep.config_tools import parse_size
 
 
 def _echo_summary(summary: object) -> None:
@@ -111,18 +111,6 @@ def convert_brisbane(events: Path, nmea: Path, output: Path, gps_offset: float |
     click.echo(f"  GPS offset {info['gps_offset_us'] / 1e6:+.3f} s ({info['gps_offset_source']})")
 
 
-def _parse_size(value: str | None) -> tuple[int, int] | None:
-    if value is None:
-        return None
-    try:
-        width, height = (int(v) for v in value.lower().split("x"))
-    except ValueError:
-        raise ConfigError(f"--sensor-size must be WIDTHxHEIGHT such as 640x480, got {value!r}") from None
-    if width <= 0 or height <= 0:
-        raise ConfigError(f"--sensor-size must be positive, got {value!r}")
-    return width, height
-
-
 @click.command("h5")
 @click.argument("file", type=click.Path(path_type=Path))
 @output_option("Recording file to write (.h5).")
@@ -141,7 +129,7 @@ def convert_h5(file: Path, output: Path, poses: Path | None, sensor_size: str | 
     from evprep.convert import convert as run_convert
     from evprep.sources.h5events import H5EventsSource
 
-    size = _parse_size(sensor_size)
+    size = None if sensor_size is None else parse_size(sensor_size, where="--sensor-size")
     existing_file(file, "event .h5 file")
     if poses is not None:
         existing_file(poses, "pose .csv file")

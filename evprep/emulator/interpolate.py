@@ -18,14 +18,17 @@ import itertools
 import math
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
+from typing import Literal, get_args
 
 import cv2
 import numpy as np
 
+from evprep.config_tools import at_least, check_fields, positive
 from evprep.emulator.pixel import inverse_lin_log, lin_log
 from evprep.errors import ConfigError
 
-INTERPOLATIONS = ("none", "linear", "flow")
+Interpolation = Literal["none", "linear", "flow"]
+INTERPOLATIONS: tuple[str, ...] = get_args(Interpolation)
 #: v2e's SloMo batch: U is chosen once per 8 frame pairs.
 FLOW_BATCH_PAIRS = 8
 DEFAULT_MAX_UPSAMPLING = 64
@@ -37,20 +40,15 @@ TimedFrame = tuple[int, np.ndarray]
 
 @dataclass(frozen=True)
 class InterpolationConfig:
-    mode: str = "none"
+    mode: Interpolation = "none"
     upsampling: int | None = None  # fixed U per pair
     timestamp_resolution_us: int | None = None  # U >= ceil(Δ / r)
     max_upsampling: int = DEFAULT_MAX_UPSAMPLING
 
     def __post_init__(self) -> None:
-        if self.mode not in INTERPOLATIONS:
-            raise ConfigError(f"interpolation must be one of {', '.join(INTERPOLATIONS)}, got {self.mode!r}")
-        if self.upsampling is not None and self.upsampling < 1:
-            raise ConfigError(f"upsampling must be at least 1, got {self.upsampling}")
-        if self.timestamp_resolution_us is not None and self.timestamp_resolution_us <= 0:
-            raise ConfigError(f"timestamp resolution must be positive, got {self.timestamp_resolution_us} µs")
-        if self.max_upsampling < 1:
-            raise ConfigError(f"max upsampling must be at least 1, got {self.max_upsampling}")
+        check_fields(self)
+        at_least(self, 1, ("upsampling", "max_upsampling"))
+        positive(self, ("timestamp_resolution_us",))
 
 
 @dataclass

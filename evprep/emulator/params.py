@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields, replace
-from typing import Any
+from typing import Any, Literal, get_args
 
+from evprep.config_tools import check_fields
 from evprep.errors import ConfigError
 
 #: v2e's SHOT_NOISE_INTEN_FACTOR: shot noise at full white is this fraction of the dark rate.
@@ -31,7 +32,8 @@ DVS_SIZES: dict[str, tuple[int, int]] = {
     "dvs1024": (1024, 768),
 }
 
-TIMING_MODES = ("v2e", "esim")
+Timing = Literal["v2e", "esim"]
+TIMING_MODES: tuple[str, ...] = get_args(Timing)
 
 
 @dataclass(frozen=True)
@@ -53,9 +55,10 @@ class DvsParams:
     leak_jitter_fraction: float = 0.1
     noise_rate_cov_decades: float = 0.1
     photoreceptor_noise: bool = False
-    timing: str = "v2e"
+    timing: Timing = "v2e"
 
     def __post_init__(self) -> None:
+        check_fields(self)
         for name in ("pos_thres", "neg_thres"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -65,8 +68,6 @@ class DvsParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"{name} must be a finite number >= 0, got {value}")
-        if self.timing not in TIMING_MODES:
-            raise ConfigError(f"timing must be one of {', '.join(TIMING_MODES)}, got {self.timing!r}")
         if self.photoreceptor_noise and not (self.shot_noise_rate_hz > 0 and self.cutoff_hz > 0):
             raise ConfigError(
                 "photoreceptor noise needs shot_noise_rate_hz > 0 (its target rate) and cutoff_hz > 0 (its filter)"

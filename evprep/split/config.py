@@ -2,8 +2,9 @@
 
 A TOML file either holds the keys at its top level or in a ``[split]`` table (so one pipeline file can
 also carry the trainer's sections). Every key is a field of :class:`SplitConfig`; an unknown key is an
-error that names it. Values with units are strings a person can read (``"time:50ms"``,
-``"distance:2m"``); they are parsed and checked once, in :func:`validate`, before any work starts.
+error that lists the known ones. Values with units are strings a person can read (``"time:50ms"``,
+``"distance:2m"``); they are parsed and checked when the configuration is built (``__post_init__``),
+before any work starts: an invalid :class:`SplitConfig` cannot exist.
 """
 
 from __future__ import annotations
@@ -14,16 +15,12 @@ import json
 import math
 import os
 import re
-from dataclasses import dataclass, fields
-from pathlib import Path
+from dataclasses import dataclass
 from typing import Any, NamedTuple
 
+from evprep.config_tools import check_fields, check_keys, field_names, from_mapping
+from evprep.config_tools import load_toml as read_toml
 from evprep.errors import ConfigError
-
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python 3.10: the same parser, packaged as tomli
-    import tomli as tomllib  # type: ignore[no-redef]
 
 
 class Window(NamedTuple):
@@ -70,6 +67,10 @@ class SplitConfig:
     shard_codec: str = "none"  # uncompressed reads fastest (docs/split.md); blosc-lz4 is ~3x smaller on disk
     frames: bool = True
 
+    def __post_init__(self) -> None:
+        check_fields(self)
+        _check_values(self)
+
     # -- derived, parsed values ------------------------------------------------------------------
     @property
     def buffer(self) -> float:
@@ -108,7 +109,7 @@ class SplitConfig:
         return hashlib.sha256(text.encode()).hexdigest()
 
 
-FIELD_NAMES = tuple(f.name for f in fields(SplitConfig))
+FIELD_NAMES = field_names(SplitConfig)
 
 _TIME_UNITS = {"us": 1, "ms": 1_000, "s": 1_000_000}
 
@@ -166,8 +167,8 @@ def parse_queries(text: str) -> QueryRule:
     return QueryRule("glob", 0.0, text)
 
 
-def validate(cfg: SplitConfig) -> SplitConfig:
-    """Check every value and every combination; raises :class:`ConfigError` with a whole sentence."""
+def _check_values(cfg: SplitConfig) -> None:
+    """Every value and every combination (types are checked before); a :class:`ConfigError` with a whole sentence."""
     window = cfg.parsed_window
     stride = cfg.parsed_stride
     cfg.parsed_queries  # noqa: B018 - parses and raises on a bad rule
@@ -204,70 +205,39 @@ def validate(cfg: SplitConfig) -> SplitConfig:
         )
     if cfg.shard_bins < 1 or not cfg.shard_mb > 0:
         raise ConfigError("shard_bins and shard_mb must be positive")
+    if cfg.seed < 0:
+        raise ConfigError(f"seed must be 0 or more, got {cfg.seed}")
     from evprep.codecs import CODECS
 
     if cfg.shard_codec not in CODECS:
         raise ConfigError(f"shard_codec {cfg.shard_codec!r}: choose one of {', '.join(CODECS)}")
-    return cfg
 
 
-def _check_types(values: dict[str, Any], where: str) -> dict[str, Any]:
-    hints = {f.name: f.type for f in fields(SplitConfig)}
-    out: dict[str, Any] = {}
-    for key, value in values.items():
-        if key not in hints:
-            raise ConfigError(f"unknown key {key!r}; known keys: {', '.join(FIELD_NAMES)}", where=where)
-        hint = str(hints[key])
-        if value is None:
-            if "None" not in hint:
-                raise ConfigError(f"{key} must not be empty", where=where)
-        elif hint.startswith("bool"):
-            if not isinstance(value, bool):
-                raise ConfigError(f"{key} must be true or false, got {value!r}", where=where)
-        elif hint.startswith("int"):
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise ConfigError(f"{key} must be an integer, got {value!r}", where=where)
-        elif hint.startswith("float"):
-            if isinstance(value, bool) or not isinstance(value, int | float):
-                raise ConfigError(f"{key} must be a number, got {value!r}", where=where)
-            value = float(value)
-        elif hint.startswith("str") and not isinstance(value, str):
-            raise ConfigError(f"{key} must be a string, got {value!r}", where=where)
-        out[key] = value
-    return out
-
-
-def load_toml(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """The split keys of a TOML file (its ``[split]`` table if it has one, else its top level)."""
-    path = Path(path)
-    try:
-        with path.open("rb") as fh:
-            data = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError("no such file", path=path) from None
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"not valid TOML: {err}", path=path) from None
+def load_toml(path: str | os.PathLike[str]) -> tuple[dict[str, Any], str | None]:
+    """The split keys of a TOML file (its ``[split]`` table if it has one, else its top level) and that table's
+    name (None for the top level)."""
+    data = read_toml(path)
     if "split" in data:
         if not isinstance(data["split"], dict):
             raise ConfigError("'split' must be a table", path=path)
-        section, where = data["split"], "[split]"
-    else:
-        # Tables at the top level belong to other tools sharing the file (the trainer's [model], [train]…).
-        section = {k: v for k, v in data.items() if not isinstance(v, dict)}
-        where = "top level"
-        if not section:
-            raise ConfigError("has no [split] table and no split keys at the top level", path=path)
-    try:
-        return _check_types(section, where)
-    except ConfigError as err:
-        raise ConfigError(err.reason, path=path, where=err.where) from None
+        return data["split"], "split"
+    # Tables at the top level belong to other tools sharing the file (the trainer's [model], [train]…).
+    section = {k: v for k, v in data.items() if not isinstance(v, dict)}
+    if not section:
+        raise ConfigError("has no [split] table and no split keys at the top level", path=path)
+    return section, None
 
 
 def build_config(toml_path: str | os.PathLike[str] | None = None, **overrides: Any) -> SplitConfig:
     """Defaults ← TOML file ← overrides (``None`` overrides are ignored: the flag was not given)."""
-    values: dict[str, Any] = {}
-    if toml_path is not None:
-        values.update(load_toml(toml_path))
     given = {k: v for k, v in overrides.items() if v is not None}
-    values.update(_check_types(given, "options"))
-    return validate(SplitConfig(**values))
+    if toml_path is None:
+        return from_mapping(SplitConfig, given)
+    from_file, table = load_toml(toml_path)
+    check_keys(SplitConfig, from_file, table=table, origin=toml_path)
+    try:
+        return from_mapping(SplitConfig, {**from_file, **given})
+    except ConfigError as err:
+        if err.where in from_file and err.where not in given:  # a bad value of the file: say which file
+            raise ConfigError(err.reason, path=toml_path, where=err.where) from None
+        raise

@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from evvpr.config import ModelConfig, parse_size
+from evvpr.config import ModelConfig, size_or_none
 from evvpr.representations.est import EST
 from evvpr.representations.fixed import EventFrame, EventVoxelGrid, FixedEST, FourChannel
 from evvpr.representations.frames import Frames
@@ -56,14 +56,14 @@ class InputTransform(nn.Module):
                 side = min(width, height)
                 self.crop = (side, side)
             else:
-                self.crop = parse_size(config.crop, "model.crop")
-            self.resize = parse_size(config.resize, "model.resize")
+                self.crop = _height_width(size_or_none(config.crop, "model.crop"))
+            self.resize = _height_width(size_or_none(config.resize, "model.resize"))
             self.mode = config.resize_mode
         self.normalize = config.normalize
         if self.crop is not None and (self.crop[0] > height or self.crop[1] > width):
             from evprep.errors import ConfigError
 
-            raise ConfigError(f"crop {self.crop[0]}x{self.crop[1]} is larger than the sensor {height}x{width}",
+            raise ConfigError(f"crop {self.crop[1]}x{self.crop[0]} is larger than the sensor {width}x{height}",
                               where="model.crop")
 
     def forward(self, grid: torch.Tensor) -> torch.Tensor:
@@ -80,6 +80,11 @@ class InputTransform(nn.Module):
         if self.normalize == "rms":
             grid = grid / (grid.pow(2).mean(dim=(1, 2, 3), keepdim=True).sqrt() + 1e-6)
         return grid
+
+
+def _height_width(size: tuple[int, int] | None) -> tuple[int, int] | None:
+    # Sizes are written width x height (evprep.config_tools.parse_size); tensors are (..., H, W).
+    return None if size is None else (size[1], size[0])
 
 
 __all__ = ["EST", "EventFrame", "EventVoxelGrid", "FixedEST", "FourChannel", "Frames", "InputTransform",

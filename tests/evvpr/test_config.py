@@ -29,18 +29,19 @@ def test_int_accepted_for_float_and_string_without_quotes():
 
 
 @pytest.mark.parametrize(("override", "message"), [
-    ("train.nope=1", "--set: unknown key train.nope; expected one of"),
+    ("train.nope=1", "--set: [train]: unknown key 'nope'; known keys: optimizer, lr, momentum, "),
     ("bogus.key=1", "--set: unknown section [bogus]"),
-    ("train.epochs=1.5", "train.epochs: expected an integer, got 1.5"),
-    ("model.backbone=resnet101", "model.backbone: expected one of resnet18, resnet34, resnet50, vgg16, alexnet"),
-    ("model.resize=224by224", "model.resize: expected 'none' or HEIGHTxWIDTH such as 224x224, got '224by224'"),
-    ("model.resize=224", "model.resize: expected a string, got 224"),
-    ("train.lr=0", "train.lr: must be positive, got 0.0"),
-    ("model.channels=1", "model.channels: needs at least 2 time channels, got 1"),
+    ("train.epochs=1.5", "--set: train.epochs: expected an integer, got 1.5"),
+    ("model.backbone=resnet101", "--set: model.backbone: expected one of resnet18, resnet34, resnet50, vgg16, alexnet"),
+    ("model.resize=224by224", "--set: model.resize: expected WIDTHxHEIGHT with positive integers, such as 346x260, "
+                              "got '224by224'"),
+    ("model.resize=224", "--set: model.resize: expected a string, got 224"),
+    ("train.lr=0", "--set: train.lr: must be positive, got 0.0"),
+    ("model.channels=1", "--set: model.channels: needs at least 2 time channels, got 1"),
     ("noequals", "--set: expected section.key=value, got 'noequals'"),
-    ("model.backbone_cut=layer2", "model.backbone_cut: expected one of layer4, layer3, got 'layer2'"),
-    ("train.augment_shift_px=-1", "train.augment_shift_px: must be 0 or more, got -1"),
-    ("train.augment_drop=1", "train.augment_drop: must be in [0, 1), got 1.0"),
+    ("model.backbone_cut=layer2", "--set: model.backbone_cut: expected one of layer4, layer3, got 'layer2'"),
+    ("train.augment_shift_px=-1", "--set: train.augment_shift_px: must be 0 or more, got -1"),
+    ("train.augment_drop=1", "--set: train.augment_drop: must be in [0, 1), got 1.0"),
 ])
 def test_bad_values_are_config_errors(override, message):
     with pytest.raises(ConfigError) as err:
@@ -83,3 +84,50 @@ def test_pipeline_files_load():
     assert (paper.model.backbone, paper.model.clusters, paper.model.input) == ("resnet34", 64, "reference")
     tiny = load_config(root / "tiny.toml")
     assert tiny.model.backbone == "resnet18"
+
+
+@pytest.mark.parametrize(("section", "values", "message"), [
+    ("TrainConfig", {"lr": float("nan")}, "train.lr: must be a finite number, got nan"),
+    ("TrainConfig", {"grad_clip": float("inf")}, "train.grad_clip: must be a finite number, got inf"),
+    ("TrainConfig", {"epochs": -1}, "train.epochs: must be positive, got -1"),
+    ("TrainConfig", {"seed": -1}, "train.seed: must be 0 or more, got -1"),
+    ("TrainConfig", {"num_workers": -2}, "train.num_workers: must be 0 or more, got -2"),
+    ("MiningConfig", {"margin": float("inf")}, "mining.margin: must be a finite number, got inf"),
+    ("MiningConfig", {"hard_negatives": -1}, "mining.hard_negatives: must be positive, got -1"),
+    ("MiningConfig", {"lambda_m": -3.0}, "mining.lambda_m: must be a positive number of metres, got -3.0"),
+    ("EvalConfig", {"phi_m": float("nan")}, "eval.phi_m: must be a finite number, got nan"),
+    ("EvalConfig", {"recall_n": (1, 0)}, "eval.recall_n: expected a list of positive integers"),
+    ("ModelConfig", {"clusters": 0}, "model.clusters: must be positive, got 0"),
+    ("ModelConfig", {"representation": "voxels"},
+     "model.representation: expected one of est, est-fixed, evg, ef, 4ch, frames, got 'voxels'"),
+    ("ModelConfig", {"crop": "10by10"},
+     "model.crop: expected WIDTHxHEIGHT with positive integers, such as 346x260, got '10by10'"),
+])
+def test_an_invalid_section_cannot_be_built(section, values, message):
+    import dataclasses
+
+    import evvpr.config as config_module
+
+    cls = getattr(config_module, section)
+    with pytest.raises(ConfigError) as err:
+        cls(**values)
+    assert str(err.value) == message
+    with pytest.raises(ConfigError):
+        dataclasses.replace(cls(), **values)
+
+
+def test_unknown_key_in_a_file_lists_the_sections_keys(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text("[eval]\nrecal_n = [1]\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(f)
+    assert str(err.value) == f"{f}: [eval]: unknown key 'recal_n'; known keys: phi_m, recall_n, no_positive, batch_size"
+
+
+def test_sizes_are_width_by_height():
+    from evvpr.config import ModelConfig, size_or_none
+    from evvpr.representations import InputTransform
+
+    assert size_or_none("128x96", "model.resize") == (128, 96) and size_or_none("none", "model.resize") is None
+    transform = InputTransform(ModelConfig(input="custom", resize="128x96"), (346, 260))
+    assert transform.resize == (96, 128)  # the tensor's (H, W)

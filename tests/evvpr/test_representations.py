@@ -161,13 +161,13 @@ def test_reference_input_crops_centre_square_and_resizes_to_224():
 
 def test_custom_crop_and_resize():
     grid = torch.zeros(1, 1, 6, 8)
-    cfg = ModelConfig(input="custom", crop="4x6", resize="2x3")
+    cfg = ModelConfig(input="custom", crop="6x4", resize="3x2")  # width x height
     assert InputTransform(cfg, (8, 6))(grid).shape == (1, 1, 2, 3)
     assert InputTransform(ModelConfig(input="custom"), (8, 6))(grid).shape == (1, 1, 6, 8)
     from evprep.errors import ConfigError
 
-    with pytest.raises(ConfigError, match=r"model\.crop: crop 7x6 is larger than the sensor 6x8"):
-        InputTransform(ModelConfig(input="custom", crop="7x6"), (8, 6))
+    with pytest.raises(ConfigError, match=r"model\.crop: crop 6x7 is larger than the sensor 8x6"):
+        InputTransform(ModelConfig(input="custom", crop="6x7"), (8, 6))
 
 
 def test_rms_normalisation_removes_each_samples_gain():

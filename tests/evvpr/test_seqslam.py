@@ -138,7 +138,7 @@ def test_seqslam_refusals(tmp_path: Path):
     assert result.output == (f"Error: {no_frames}: the shards have no intensity frames (split with --frames); "
                              "use --input events\n")
     result = runner.invoke(main, ["baseline", "seqslam", str(no_frames), "--size", "32"])
-    assert result.output == "Error: --size: expected WIDTHxHEIGHT, e.g. 32x24, got '32'\n"
+    assert result.output == "Error: --size: expected WIDTHxHEIGHT with positive integers, such as 346x260, got '32'\n"
     result = runner.invoke(main, ["baseline", "seqslam", str(no_frames), "--v-min", "1.5", "--v-max", "1.2"])
     assert result.output == "Error: the velocity range needs 0 < --v-min <= --v-max, got 1.5 and 1.2\n"
     events = runner.invoke(main, ["baseline", "seqslam", str(no_frames), "--input", "events", "-o",

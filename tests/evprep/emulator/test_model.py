@@ -160,7 +160,7 @@ def test_params_validation() -> None:
         params_from_preset("foggy")
     with pytest.raises(ConfigError, match="unknown DVS parameters: bogus"):
         default_params().with_overrides(bogus=1)
-    with pytest.raises(ConfigError, match="interpolation must be one of"):
+    with pytest.raises(ConfigError, match=r"^mode: expected one of none, linear, flow, got 'slomo'$"):
         InterpolationConfig(mode="slomo")
 
 

@@ -204,7 +204,8 @@ def test_cli_convert_h5(tmp_path):
     assert result.output.startswith(f"Error: {path}: no positions: DSEC event files carry none")
     result = CliRunner().invoke(main, ["convert", "h5", str(path), "-o", str(out), "--sensor-size", "640by480"])
     assert result.exit_code == 1
-    assert result.output == "Error: --sensor-size must be WIDTHxHEIGHT such as 640x480, got '640by480'\n"
+    assert result.output == ("Error: --sensor-size: expected WIDTHxHEIGHT with positive integers, such as 346x260, "
+                             "got '640by480'\n")
 
 
 def test_sensor_size_parsing_is_a_config_error():

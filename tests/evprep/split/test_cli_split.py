@@ -132,7 +132,7 @@ def test_unknown_config_key_is_named(recordings: list[Path], tmp_path: Path) -> 
     top = tmp_path / "top.toml"
     top.write_text('lambda_m = "ten"\n')
     code, output = run("split", str(recordings[0]), "-o", str(tmp_path / "o"), "--config", str(top))
-    assert (code, output) == (1, f"Error: {top}: top level: lambda_m must be a number, got 'ten'\n")
+    assert (code, output) == (1, f"Error: {top}: lambda_m: expected a number, got 'ten'\n")
     assert not (tmp_path / "o").exists()
 
 
