@@ -42,5 +42,5 @@ CODECS: dict[str, Codec] = {
         Codec("blosc-zstd", True),
     )
 }
-#: Chosen by pipelines/bench/bench_compression.py (see the README's performance table).
+#: Chosen by pipelines/bench/bench_mvsec.py (its codec table: write rate and bytes per event of each codec).
 DEFAULT_CODEC = "blosc-lz4"

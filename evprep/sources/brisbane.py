@@ -81,8 +81,7 @@ class NmeaFixes:
 
 
 def _utc_us(date: dt.date, tod: dt.time) -> int:
-    utc = dt.timezone.utc  # noqa: UP017 - Python 3.10 has no dt.UTC
-    stamp = dt.datetime.combine(date, tod.replace(tzinfo=None), tzinfo=utc)
+    stamp = dt.datetime.combine(date, tod.replace(tzinfo=None), tzinfo=dt.UTC)
     return int(stamp.timestamp()) * 1_000_000 + stamp.microsecond
 
 

@@ -94,7 +94,7 @@ def _angle(value: float, degree_digits: int) -> tuple[str, bool]:
 
 
 def _utc(t_us: int) -> dt.datetime:
-    return dt.datetime.fromtimestamp(t_us / 1e6, tz=dt.timezone.utc)  # noqa: UP017 - Python 3.10 has no dt.UTC
+    return dt.datetime.fromtimestamp(t_us / 1e6, tz=dt.UTC)
 
 
 def write_nmea(
