@@ -17,7 +17,7 @@ from evprep.events import MonotonicGuard
 from evprep.geo import path_length
 from evprep.recording import RecordingWriter
 from evprep.sources.base import Source
-from evprep.summary import format_counts
+from evprep.summary import written_lines
 
 FRAME_BATCH = 32
 HINT_MARGIN_US = 60_000_000
@@ -37,15 +37,11 @@ class ConvertSummary:
 
     def lines(self) -> list[str]:
         rate = self.events / self.seconds / 1e6 if self.seconds > 0 else float("nan")
-        out = [
-            f"wrote {self.output}",
+        return written_lines(self.output, [
             f"  events {self.events:,} over {self.duration_s:.1f} s, frames {self.frames:,}, poses {self.poses:,}"
             f" ({self.crs}, {self.distance_m:,.0f} m)",
             f"  converted in {self.seconds:.1f} s ({rate:.1f} M events/s)",
-        ]
-        if skipped := format_counts(self.counts):
-            out.append("  skipped or repaired: " + skipped)
-        return out
+        ], self.counts)
 
 
 def convert(

@@ -21,7 +21,7 @@ from evprep.errors import ConfigError, SourceError
 from evprep.events import EventChunk
 from evprep.geo import PoseTrack
 from evprep.recording import RecordingWriter
-from evprep.summary import format_counts
+from evprep.summary import written_lines
 
 OUTPUT_FORMATS = ("recording", "v2e", "v2e-text")
 #: Events are buffered up to this many before an HDF5 append (one append per frame is slow).
@@ -43,15 +43,11 @@ class EmulateSummary:
 
     def lines(self) -> list[str]:
         fps = self.emulated_frames / self.seconds if self.seconds > 0 else float("nan")
-        out = [
-            f"wrote {self.output}",
+        return written_lines(self.output, [
             f"  frames {self.source_frames:,} (emulated {self.emulated_frames:,}), events {self.events:,} "
             f"(ON {self.on:,}, OFF {self.off:,}, of which shot noise {self.noise:,})",
             f"  emulated in {self.seconds:.1f} s ({fps:,.0f} frames/s)",
-        ]
-        if skipped := format_counts(self.counts):
-            out.append("  skipped or repaired: " + skipped)
-        return out
+        ], self.counts)
 
 
 class _EventBuffer:
@@ -107,14 +103,13 @@ def emulate_to_file(
     stored: list[tuple[int, np.ndarray]] = []
     bar = tqdm(desc=f"emulate {output.name}", unit="frame", disable=not progress, leave=False)
 
-    t_origin = int(first[0])
     if output_format == "recording":
         sink: Any = RecordingWriter(output, sensor_size=(width, height), source_format=source_format,
                                     source_files=source_files, codec=codec, overwrite=overwrite)
     elif output_format == "v2e":
-        sink = V2eH5Writer(output, t_origin_us=t_origin, overwrite=overwrite, frames=store_frames)
+        sink = V2eH5Writer(output, t_origin_us=int(first[0]), overwrite=overwrite, frames=store_frames)
     else:
-        sink = V2eTextWriter(output, t_origin_us=t_origin, overwrite=overwrite)
+        sink = V2eTextWriter(output, t_origin_us=int(first[0]), overwrite=overwrite)
 
     def flush_frames() -> None:
         if stored:
@@ -144,13 +139,24 @@ def emulate_to_file(
         bar.close()
         counts = {**(input_counts or {}), **emulation.counts()}
         if output_format == "recording":
-            sink.set_poses(PoseTrack(t=np.empty(0, np.int64), easting=np.empty(0), northing=np.empty(0)))
-            sink.add_counts(counts)
-            sink.set_attr("emulator", {**_provenance(params, seed, emulation, width, height),
-                                       "statistics": emulation.statistics()})
-            for key, value in (extra_attrs or {}).items():
-                sink.set_attr(key, value)
+            _finish_recording(sink, counts, {**_provenance(params, seed, emulation, width, height),
+                                             "statistics": emulation.statistics()}, extra_attrs or {})
         sink.commit()
+    return _summary(output, emulation, n_events, time.perf_counter() - started, counts)
+
+
+def _finish_recording(sink: RecordingWriter, counts: dict[str, int], provenance: dict[str, Any],
+                      extra_attrs: dict[str, Any]) -> None:
+    # Frames alone carry no positions: the recording gets an empty track.
+    sink.set_poses(PoseTrack(t=np.empty(0, np.int64), easting=np.empty(0), northing=np.empty(0)))
+    sink.add_counts(counts)
+    sink.set_attr("emulator", provenance)
+    for key, value in extra_attrs.items():
+        sink.set_attr(key, value)
+
+
+def _summary(output: Path, emulation: Emulation, n_events: int, seconds: float,
+             counts: dict[str, int]) -> EmulateSummary:
     stats = emulation.emulator.stats if emulation.emulator else None
     return EmulateSummary(
         output=output, source_frames=emulation.interpolator.stats.source_frames,
@@ -158,7 +164,7 @@ def emulate_to_file(
         on=(stats.on_events + stats.shot_on_events) if stats else 0,
         off=(stats.off_events + stats.shot_off_events) if stats else 0,
         noise=(stats.shot_on_events + stats.shot_off_events) if stats else 0,
-        seconds=time.perf_counter() - started, counts=counts,
+        seconds=seconds, counts=counts,
     )
 
 

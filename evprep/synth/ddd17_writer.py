@@ -200,6 +200,91 @@ class DddWritten:
     epochs: list[Epoch] = field(default_factory=list)
 
 
+def _packets(events: EventChunk, starts: np.ndarray, offsets: np.ndarray, packet_us: int,
+             max_packet_events: int) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int]]]:
+    """Each event's epoch and device time, and the packets' event ranges: a packet ends at a new epoch, a new
+    overflow period, a new packet interval, or when it is full."""
+    epoch_of = np.searchsorted(starts, events.t, side="right") - 1
+    if (epoch_of < 0).any():
+        raise ValueError("an event is before the first epoch")
+    device = events.t - offsets[epoch_of]
+    key = (epoch_of.astype(np.int64) << 40) | ((device >> TS_OVERFLOW_SHIFT) << 32) | (device // packet_us)
+    cuts = np.flatnonzero(np.diff(key)) + 1
+    bounds = [0]
+    for stop in [*cuts.tolist(), len(events)]:
+        while stop - bounds[-1] > max_packet_events:
+            bounds.append(bounds[-1] + max_packet_events)
+        bounds.append(stop)
+    return epoch_of, device, list(itertools.pairwise(bounds))
+
+
+def _write_values(writer: DddFileWriter, events: EventChunk, gps_t: np.ndarray, gps_lat: np.ndarray,
+                  gps_lon: np.ndarray, gps_zero_fixes: int) -> None:
+    """GPS (latitude and longitude are separate messages a few ms apart; zeros before the first fix), then
+    vehicle speed and steering angle every 100 ms."""
+    zero_t = [int(gps_t[0]) - 1_000_000 * (gps_zero_fixes - i) for i in range(gps_zero_fixes)]
+    for t in zero_t:
+        writer.add_value("latitude", t, 0.0)
+        writer.add_value("longitude", t + 3000, 0.0)
+    for t, la, lo_ in zip(gps_t, gps_lat, gps_lon, strict=True):
+        writer.add_value("latitude", int(t), float(la))
+        writer.add_value("longitude", int(t) + 3000, float(lo_))
+    speed_t = np.arange(int(events.t[0]), int(events.t[-1]), 100_000)
+    for t in speed_t:
+        writer.add_value("vehicle_speed", int(t), 50.0 + 5 * np.sin(t / 1e6))
+        writer.add_value("steering_wheel_angle", int(t) + 7000, 3.0 * np.cos(t / 3e6))
+
+
+def _write_packets(writer: DddFileWriter, events: EventChunk, epochs: list[Epoch], epoch_of: np.ndarray,
+                   device: np.ndarray, packets: list[tuple[int, int]], delays: np.ndarray,
+                   frames: list[tuple[int, np.ndarray]], *, exposure_us: int, imu_every: int, capacity_slack: int,
+                   rng: np.random.Generator) -> list[tuple[str, object]]:
+    """The dvs rows in host-time order: polarity packets, frames, timestamp resets and wraps, IMU; returns
+    each row's kind and payload (event range, frame) so the caller knows what a file holds."""
+    starts = np.array([e.host_start for e in epochs], np.int64)
+    offsets = np.array([e.offset for e in epochs], np.int64)
+    fi = 0
+    row_kinds: list[tuple[str, object]] = []
+
+    def put(host: int, packet: tuple[bytes, bytes], kind: str, payload: object) -> None:
+        writer.add_packet(host, packet)
+        row_kinds.append((kind, payload))
+
+    def frames_until(host: int) -> None:
+        """Frame packets of the frames whose exposure ended by ``host``, in their epoch's device time."""
+        nonlocal fi
+        while fi < len(frames) and frames[fi][0] + exposure_us // 2 <= host:
+            t_mid, img = frames[fi]
+            fe = int(np.searchsorted(starts, t_mid, side="right")) - 1
+            d_mid = t_mid - int(offsets[max(fe, 0)])
+            pkt = frame_packet(img, d_mid - exposure_us // 2, d_mid + exposure_us // 2)
+            put(t_mid + exposure_us // 2 + 1000, pkt, "frame", (t_mid, img))
+            fi += 1
+
+    last_epoch, last_overflow = 0, int(device[0]) >> TS_OVERFLOW_SHIFT
+    for k, (lo, hi) in enumerate(packets):
+        e = int(epoch_of[lo])
+        d = device[lo:hi]
+        host_last = int(events.t[hi - 1])
+        if e != last_epoch:  # the old epoch's frames go before the reset, the new epoch's after it
+            frames_until(epochs[e].host_start - 1)
+            put(epochs[e].host_start, special_packet([SPECIAL_TIMESTAMP_RESET], [0]), "special", None)
+            last_epoch, last_overflow = e, int(d[0]) >> TS_OVERFLOW_SHIFT
+        frames_until(host_last)
+        overflow = int(d[0]) >> TS_OVERFLOW_SHIFT
+        if overflow != last_overflow:
+            put(host_last, special_packet([SPECIAL_TIMESTAMP_WRAP], [overflow << TS_OVERFLOW_SHIFT]),
+                "special", None)
+            last_overflow = overflow
+        cap = None if not capacity_slack else hi - lo + capacity_slack
+        pkt = polarity_packet(events.x[lo:hi], events.y[lo:hi], events.p[lo:hi], d, capacity=cap)
+        put(host_last + int(delays[k]), pkt, "polarity", (lo, hi))
+        if imu_every and k % imu_every == imu_every - 1:
+            put(host_last + 500, imu6_packet([int(d[-1]) - 500, int(d[-1])], rng), "imu", None)
+    frames_until(int(frames[-1][0]) + exposure_us if frames else 0)
+    return row_kinds
+
+
 def write_ddd17(
     path: Path,
     events: EventChunk,
@@ -232,78 +317,18 @@ def write_ddd17(
         epochs = [Epoch(t_first - 3_000_000, (1 << TS_OVERFLOW_SHIFT) - 4_000_000)]
     epochs = sorted(epochs, key=lambda e: e.host_start)
     starts = np.array([e.host_start for e in epochs], np.int64)
-    epoch_of = np.searchsorted(starts, events.t, side="right") - 1
-    if (epoch_of < 0).any():
-        raise ValueError("an event is before the first epoch")
     offsets = np.array([e.offset for e in epochs], np.int64)
-    device = events.t - offsets[epoch_of]
-    # Packet boundaries: a new epoch, a new overflow period, a new packet interval, or a full packet.
-    key = (epoch_of.astype(np.int64) << 40) | ((device >> TS_OVERFLOW_SHIFT) << 32) | (device // packet_us)
-    cuts = np.flatnonzero(np.diff(key)) + 1
-    bounds = [0]
-    for stop in [*cuts.tolist(), len(events)]:
-        while stop - bounds[-1] > max_packet_events:
-            bounds.append(bounds[-1] + max_packet_events)
-        bounds.append(stop)
-    packets = list(itertools.pairwise(bounds))
+    epoch_of, device, packets = _packets(events, starts, offsets, packet_us, max_packet_events)
     delays = np.zeros(len(packets), np.int64) if host_delay_us is None else np.asarray(host_delay_us, np.int64)
     if len(delays) < len(packets):
         raise ValueError(f"host_delay_us has {len(delays)} values for {len(packets)} packets")
 
-    frames = sorted(frames, key=lambda f: f[0])
-    fi = 0
-    row_kinds: list[tuple[str, object]] = []
     with DddFileWriter(path) as writer:
-        def put(host: int, packet: tuple[bytes, bytes], kind: str, payload: object) -> None:
-            writer.add_packet(host, packet)
-            row_kinds.append((kind, payload))
-
-        def frames_until(host: int) -> None:
-            """Frame packets of the frames whose exposure ended by ``host``, in their epoch's device time."""
-            nonlocal fi
-            while fi < len(frames) and frames[fi][0] + exposure_us // 2 <= host:
-                t_mid, img = frames[fi]
-                fe = int(np.searchsorted(starts, t_mid, side="right")) - 1
-                d_mid = t_mid - int(offsets[max(fe, 0)])
-                pkt = frame_packet(img, d_mid - exposure_us // 2, d_mid + exposure_us // 2)
-                put(t_mid + exposure_us // 2 + 1000, pkt, "frame", (t_mid, img))
-                fi += 1
-
-        last_epoch, last_overflow = 0, int(device[0]) >> TS_OVERFLOW_SHIFT
-        for k, (lo, hi) in enumerate(packets):
-            e = int(epoch_of[lo])
-            d = device[lo:hi]
-            host_last = int(events.t[hi - 1])
-            if e != last_epoch:  # the old epoch's frames go before the reset, the new epoch's after it
-                frames_until(epochs[e].host_start - 1)
-                put(epochs[e].host_start, special_packet([SPECIAL_TIMESTAMP_RESET], [0]), "special", None)
-                last_epoch, last_overflow = e, int(d[0]) >> TS_OVERFLOW_SHIFT
-            frames_until(host_last)
-            overflow = int(d[0]) >> TS_OVERFLOW_SHIFT
-            if overflow != last_overflow:
-                put(host_last, special_packet([SPECIAL_TIMESTAMP_WRAP], [overflow << TS_OVERFLOW_SHIFT]),
-                    "special", None)
-                last_overflow = overflow
-            cap = None if not capacity_slack else hi - lo + capacity_slack
-            pkt = polarity_packet(events.x[lo:hi], events.y[lo:hi], events.p[lo:hi], d, capacity=cap)
-            put(host_last + int(delays[k]), pkt, "polarity", (lo, hi))
-            if imu_every and k % imu_every == imu_every - 1:
-                put(host_last + 500, imu6_packet([int(d[-1]) - 500, int(d[-1])], rng), "imu", None)
-        frames_until(int(frames[-1][0]) + exposure_us if frames else 0)
-
-        # GPS: latitude and longitude are separate messages a few ms apart; zeros before the first fix.
+        row_kinds = _write_packets(writer, events, epochs, epoch_of, device, packets, delays,
+                                   sorted(frames, key=lambda f: f[0]), exposure_us=exposure_us, imu_every=imu_every,
+                                   capacity_slack=capacity_slack, rng=rng)
         gps_t = np.asarray(gps_t, np.int64)
-        zero_t = [int(gps_t[0]) - 1_000_000 * (gps_zero_fixes - i) for i in range(gps_zero_fixes)]
-        for t in zero_t:
-            writer.add_value("latitude", t, 0.0)
-            writer.add_value("longitude", t + 3000, 0.0)
-        for t, la, lo_ in zip(gps_t, gps_lat, gps_lon, strict=True):
-            writer.add_value("latitude", int(t), float(la))
-            writer.add_value("longitude", int(t) + 3000, float(lo_))
-        speed_t = np.arange(int(events.t[0]), int(events.t[-1]), 100_000)
-        for t in speed_t:
-            writer.add_value("vehicle_speed", int(t), 50.0 + 5 * np.sin(t / 1e6))
-            writer.add_value("steering_wheel_angle", int(t) + 7000, 3.0 * np.cos(t / 3e6))
+        _write_values(writer, events, gps_t, gps_lat, gps_lon, gps_zero_fixes)
         n_dvs = writer.rows_written["dvs"]
         n_lat, n_lon = writer.rows_written["latitude"], writer.rows_written["longitude"]
 
