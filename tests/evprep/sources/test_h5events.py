@@ -209,8 +209,8 @@ def test_cli_convert_h5(tmp_path):
 
 
 def test_sensor_size_parsing_is_a_config_error():
-    from evprep.cli.convert import _parse_size
+    from evprep.config_tools import parse_size  # the one size parser --sensor-size uses
 
-    assert _parse_size("346x260") == (346, 260)
+    assert parse_size("346x260") == (346, 260)
     with pytest.raises(ConfigError):
-        _parse_size("0x260")
+        parse_size("0x260")
