@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from evprep.cli.common import ErrorReportingGroup, overwrite_option, quiet_option
+from evprep.manifest import SPLITS
 
 
 @click.group("export", cls=ErrorReportingGroup)
@@ -21,7 +22,7 @@ def export_cmd() -> None:
 @click.option("--representation", type=click.Choice(["ef", "count", "frames"]), default="ef", show_default=True,
               help="ef: event frame as RGB (red ON, blue OFF); count: event counts as grey; frames: the intensity "
                    "frames.")
-@click.option("--split", "splits", type=click.Choice(["train", "test"]), multiple=True,
+@click.option("--split", "splits", type=click.Choice(SPLITS), multiple=True,
               help="Split(s) to export (repeatable; default both).")
 @overwrite_option
 @quiet_option
@@ -33,7 +34,7 @@ def export_vg_cmd(shards: Path, output: Path, representation: str, splits: tuple
 
     if not shards.is_dir():
         raise ShardError("no such shard directory", path=shards)
-    summary = export_vg(shards, output, representation=representation, splits=splits or ("train", "test"),
+    summary = export_vg(shards, output, representation=representation, splits=splits or SPLITS,
                         overwrite=overwrite, progress=not quiet)
     for line in summary.lines():
         click.echo(line)

@@ -81,7 +81,7 @@ class DvsParams:
         known = {f.name for f in fields(self)}
         unknown = sorted(set(overrides) - known)
         if unknown:
-            raise ConfigError(f"unknown DVS parameters: {', '.join(unknown)}")
+            raise ConfigError(f"unknown DVS parameters: {', '.join(unknown)}; known: {', '.join(sorted(known))}")
         return replace(self, **overrides)
 
 
