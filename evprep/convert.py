@@ -17,7 +17,7 @@ from evprep.events import MonotonicGuard
 from evprep.geo import path_length
 from evprep.recording import RecordingWriter
 from evprep.sources.base import Source
-from evprep.summary import format_counts
+from evprep.summary import written_lines
 
 FRAME_BATCH = 32
 HINT_MARGIN_US = 60_000_000
@@ -48,19 +48,16 @@ class ConvertSummary:
 
     def lines(self) -> list[str]:
         rate = self.events / self.seconds / 1e6 if self.seconds > 0 else float("nan")
-        out = [
-            f"wrote {self.output}",
+        details = [
             f"  events {self.events:,} over {self.duration_s:.1f} s, frames {self.frames:,}, poses {self.poses:,}"
             f" ({self.crs}, {self.distance_m:,.0f} m)",
             f"  converted in {self.seconds:.1f} s ({rate:.1f} M events/s)",
         ]
         if self.report_overlap and self.event_span is not None and self.pose_span is not None:
             share = 100.0 * self.overlap_s / self.duration_s if self.duration_s > 0 else 100.0
-            out.append(f"  positions {_fmt_range(*self.pose_span)} cover {self.overlap_s:,.3f} s of the events' "
-                       f"{self.duration_s:,.3f} s ({share:.1f} %)")
-        if skipped := format_counts(self.counts):
-            out.append("  skipped or repaired: " + skipped)
-        return out
+            details.append(f"  positions {_fmt_range(*self.pose_span)} cover {self.overlap_s:,.3f} s of the events' "
+                           f"{self.duration_s:,.3f} s ({share:.1f} %)")
+        return written_lines(self.output, details, self.counts)
 
 
 def convert(

@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from evprep.atomic import atomic_path, write_text_atomic
 from evprep.errors import ConfigError, OutputError, ShardError
+from evprep.manifest import Role
 from evprep.shards import ShardSet
 from evvpr.config import to_toml
 from evvpr.data import IndexSubset, ShardDataset, collate_samples, open_shards
@@ -156,9 +157,11 @@ def write_recalls(result: RecallTable, out_dir: Path) -> list[Path]:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    with atomic_path(png_path) as tmp:
-        fig.savefig(tmp, dpi=120, format="png")
-    plt.close(fig)
+    try:
+        with atomic_path(png_path) as tmp:
+            fig.savefig(tmp, dpi=120, format="png")
+    finally:
+        plt.close(fig)
     return [csv_path, json_path, png_path]
 
 
@@ -180,7 +183,7 @@ def load_model(run_or_ckpt: Path, sensor_size: tuple[int, int], device: torch.de
     return model.to(device).eval(), config, path
 
 
-def split_rows(bins: pd.DataFrame, split: str, role: int | None = None) -> np.ndarray:
+def split_rows(bins: pd.DataFrame, split: str, role: Role | None = None) -> np.ndarray:
     mask = np.ones(len(bins), dtype=bool) if split == "all" else (bins["split"] == split).to_numpy().copy()
     if role is not None:
         mask &= (bins["role"] == role).to_numpy()
@@ -189,7 +192,7 @@ def split_rows(bins: pd.DataFrame, split: str, role: int | None = None) -> np.nd
 
 def database_and_queries(shards: ShardSet, split: str) -> tuple[np.ndarray, np.ndarray]:
     """The split's database and query rows; a ShardError when either is empty."""
-    db_rows, q_rows = split_rows(shards.bins, split, 0), split_rows(shards.bins, split, 1)
+    db_rows, q_rows = split_rows(shards.bins, split, Role.DATABASE), split_rows(shards.bins, split, Role.QUERY)
     if len(db_rows) == 0 or len(q_rows) == 0:
         raise ShardError(f"the {split} split has {len(db_rows)} database and {len(q_rows)} query bins; "
                          "evaluation needs both", path=shards.directory)

@@ -13,13 +13,15 @@ import click
 
 from evprep.cli.common import (
     compression_option,
+    error_line,
     existing_file,
     frames_option,
     output_option,
     overwrite_option,
     quiet_option,
 )
-from evprep.errors import ConfigError, EvprepError
+from evprep.config_tools import parse_size
+from evprep.errors import ConfigError, SourceError
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -52,21 +54,16 @@ def convert_mvsec(
     from evprep.sources.mvsec import open_mvsec
 
     if data.is_dir() and (data / "metadata.yaml").exists():
-        raise EvprepError("is a ROS2 bag folder, not an MVSEC bag: convert it with 'evprep convert rosbag'",
+        raise SourceError("is a ROS2 bag folder, not an MVSEC bag: convert it with 'evprep convert rosbag'",
                           path=data)
     existing_file(data, ".bag or .hdf5 file")
     if gt is not None:
         existing_file(gt, ".bag or .hdf5 file")
-    source = open_mvsec(data, gt, camera=camera, events_topic=events_topic, image_topic=image_topic,
-                        gps_topic=gps_topic, pose_topic=pose_topic)
-    try:
-        files = [data] + ([gt] if gt else [])
+    with open_mvsec(data, gt, camera=camera, events_topic=events_topic, image_topic=image_topic,
+                    gps_topic=gps_topic, pose_topic=pose_topic) as source:
         summary = run_convert(source, output, frames=frames, codec=compression, overwrite=overwrite,
-                              progress=not quiet, source_files=files)
-    finally:
-        source.close()
-    for line in summary.lines():
-        click.echo(line)
+                              progress=not quiet, source_files=[data] + ([gt] if gt else []))
+    _echo_summary(summary)
 
 
 @click.command("ddd17")
@@ -84,13 +81,10 @@ def convert_ddd17(recording: Path, output: Path, frames: bool, rotate180: bool, 
     from evprep.sources.ddd17 import Ddd17Source
 
     existing_file(recording, "DDD17/DDD20 rec<time>.hdf5 file")
-    source = Ddd17Source(recording, progress=not quiet, rotate180=rotate180)
-    try:
+    with Ddd17Source(recording, progress=not quiet, rotate180=rotate180) as source:
         summary = run_convert(source, output, frames=frames, codec=compression, overwrite=overwrite,
                               progress=not quiet, source_files=[recording])
         clock = source.epochs
-    finally:
-        source.close()
     _echo_summary(summary)
     for epoch in clock:
         click.echo(f"  device clock → host: offset {epoch.offset_us / 1e6:.6f} s (spread {epoch.spread_us:.0f} µs "
@@ -118,29 +112,14 @@ def convert_brisbane(events: Path, nmea: Path, output: Path, gps_offset: float |
 
     existing_file(events, ".parquet or .bag file")
     existing_file(nmea, ".nmea file")
-    source = BrisbaneSource(events, nmea, gps_offset_s=gps_offset, traverse=traverse)
-    try:
+    with BrisbaneSource(events, nmea, gps_offset_s=gps_offset, traverse=traverse) as source:
         summary = run_convert(source, output, frames=frames, codec=compression, overwrite=overwrite,
                               progress=not quiet, source_files=[events, nmea])
         info = source.describe()
         for warning in source.warnings:
-            click.echo(f"Warning: {warning}", err=True)
-    finally:
-        source.close()
+            click.echo(f"Warning: {error_line(warning)}", err=True)
     _echo_summary(summary)
     click.echo(f"  GPS offset {info['gps_offset_us'] / 1e6:+.3f} s ({info['gps_offset_source']})")
-
-
-def _parse_size(value: str | None) -> tuple[int, int] | None:
-    if value is None:
-        return None
-    try:
-        width, height = (int(v) for v in value.lower().split("x"))
-    except ValueError:
-        raise ConfigError(f"--sensor-size must be WIDTHxHEIGHT such as 640x480, got {value!r}") from None
-    if width <= 0 or height <= 0:
-        raise ConfigError(f"--sensor-size must be positive, got {value!r}")
-    return width, height
 
 
 def gps_options(f: F) -> F:
@@ -175,7 +154,7 @@ def convert_h5(file: Path, output: Path, poses: Path | None, gps: Path | None, g
     from evprep.sources.gps_files import aligned_gps_track
     from evprep.sources.h5events import H5EventsSource
 
-    size = _parse_size(sensor_size)
+    size = None if sensor_size is None else parse_size(sensor_size, where="--sensor-size")
     if poses is not None and gps is not None:
         raise ConfigError("give --poses or --gps, not both")
     if gps is None and (gps_topic is not None or gps_offset is not None):
@@ -183,8 +162,7 @@ def convert_h5(file: Path, output: Path, poses: Path | None, gps: Path | None, g
     existing_file(file, "event .h5 file")
     if poses is not None:  # a --gps file or ROS2 bag folder is checked by its reader
         existing_file(poses, "pose .csv file")
-    source = H5EventsSource(file, poses, sensor_size=size, time_offset_us=time_offset)
-    try:
+    with H5EventsSource(file, poses, sensor_size=size, time_offset_us=time_offset) as source:
         if gps is not None:
             absolute = source.absolute_time or time_offset is not None
             clock = "absolute times" if absolute else f"{source.layout} times are relative"
@@ -193,8 +171,6 @@ def convert_h5(file: Path, output: Path, poses: Path | None, gps: Path | None, g
         files = [file] + [p for p in (poses, gps) if p is not None]
         summary = run_convert(source, output, frames=frames, codec=compression, overwrite=overwrite,
                               progress=not quiet, source_files=files, report_overlap=gps is not None)
-    finally:
-        source.close()
     _echo_summary(summary)
     click.echo(f"  layout {source.layout}, sensor {source.sensor_size[0]}x{source.sensor_size[1]}")
 
@@ -219,11 +195,11 @@ def convert_events(file: Path, output: Path, gps: Path | None, gps_topic: str | 
 
     size = sensor_size_option(width, height)
     existing_file(file, "event file")
-    source = open_camera_file(file, gps=gps, gps_topic=gps_topic, gps_offset_s=gps_offset,
-                              time_offset_s=time_offset, sensor_size=size)
-    files = [file] + ([gps] if gps else [])
-    summary = run_convert(source, output, frames=False, codec=compression, overwrite=overwrite,
-                          progress=not quiet, source_files=files, report_overlap=True)
+    with open_camera_file(file, gps=gps, gps_topic=gps_topic, gps_offset_s=gps_offset,
+                          time_offset_s=time_offset, sensor_size=size) as source:
+        files = [file] + ([gps] if gps else [])
+        summary = run_convert(source, output, frames=False, codec=compression, overwrite=overwrite,
+                              progress=not quiet, source_files=files, report_overlap=True)
     _echo_summary(summary)
     w, h = source.sensor_size
     click.echo(f"  {KIND_NAMES[source.kind]}, sensor {w}x{h} (from the {source.sensor_size_source}), "
@@ -259,15 +235,12 @@ def convert_rosbag(bag: Path, output: Path, events_topic: str | None, gps_topic:
     if width is not None and height is not None and (width <= 0 or height <= 0):
         raise ConfigError(f"--width and --height must be positive, got {width}x{height}")
     size = (width, height) if width is not None and height is not None else None
-    source = RosbagSource(bag, events_topic=events_topic, gps_bag=gps_bag, gps_topic=gps_topic,
-                          gps_offset_us=round(gps_offset * 1e6), sensor_size=size, progress=not quiet)
-    try:
+    with RosbagSource(bag, events_topic=events_topic, gps_bag=gps_bag, gps_topic=gps_topic,
+                      gps_offset_us=round(gps_offset * 1e6), sensor_size=size, progress=not quiet) as source:
         files = [bag] + ([gps_bag] if gps_bag else [])
         summary = run_convert(source, output, frames=False, codec=compression, overwrite=overwrite,
                               progress=not quiet, source_files=files)
         info = source.describe()
-    finally:
-        source.close()
     _echo_summary(summary)
     click.echo(f"  {info['events_topic']} ({info['events_type']}, {info['encoding']}), sensor "
                f"{info['sensor_size'][0]}x{info['sensor_size'][1]}, {info['event_messages']:,} messages")

@@ -31,7 +31,7 @@ import numpy as np
 from evprep.errors import ConfigError, FormatError, SourceError
 from evprep.events import EventChunk
 from evprep.geo import PoseTrack
-from evprep.sources.base import Frame
+from evprep.sources.base import Frame, SourceBase
 
 AEDAT4_MAGIC = b"#!AER-DAT4.0"
 ES_MAGIC = b"Event Stream"
@@ -189,7 +189,7 @@ def _looks_like_text(head: bytes) -> bool:
 
 
 # -- the source -----------------------------------------------------------------------------------------
-class CameraFileSource:
+class CameraFileSource(SourceBase):
     """An event-camera file (any kind above) with positions from a separate GPS file.
 
     ``poses`` is a callable returning the GPS track already on the events' clock (see

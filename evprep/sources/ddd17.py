@@ -37,7 +37,7 @@ from tqdm import tqdm
 from evprep.errors import FormatError, SourceError
 from evprep.events import EventChunk
 from evprep.geo import PoseTrack, sort_unique_times, track_from_wgs84
-from evprep.sources.base import Frame, open_h5
+from evprep.sources.base import Frame, SourceBase, open_h5
 from evprep.sources.caer import TS_OVERFLOW_SHIFT, decode_polarity, device_time_us
 from evprep.sources.h5vlen import DirectRows, H5pyRows
 
@@ -97,7 +97,7 @@ def parse_host_time(row0: np.ndarray) -> int | None:
     return int(raw)
 
 
-class Ddd17Source:
+class Ddd17Source(SourceBase):
     """A DDD17/DDD20 ``rec<time>.hdf5`` recording (one drive)."""
 
     name = "ddd17"

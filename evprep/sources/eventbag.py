@@ -31,7 +31,7 @@ from tqdm import tqdm
 from evprep.errors import FormatError, SourceError
 from evprep.events import EventChunk, MonotonicGuard
 from evprep.geo import PoseTrack
-from evprep.sources.base import Frame
+from evprep.sources.base import Frame, SourceBase
 from evprep.sources.caer import decode_polarity
 from evprep.sources.evt3 import Evt3Decoder, decode_mono
 from evprep.sources.packets import EventPacketMessage, parse_event_array_cdr, parse_event_packet
@@ -139,7 +139,7 @@ def fmt_time_range(t0_us: int, t1_us: int) -> str:
 
 
 # -- the source -------------------------------------------------------------------------------------------
-class RosbagSource:
+class RosbagSource(SourceBase):
     """Events of one topic of a ROS1/ROS2 bag and NavSatFix GPS of the same or another bag."""
 
     name = "rosbag"

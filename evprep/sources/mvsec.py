@@ -22,7 +22,7 @@ import numpy as np
 from evprep.errors import EvprepError, FormatError, SourceError
 from evprep.events import EventChunk
 from evprep.geo import PoseTrack, sort_unique_times, track_from_local
-from evprep.sources.base import Frame, open_h5, sniff_format
+from evprep.sources.base import Frame, SourceBase, open_h5, sniff_format
 from evprep.sources.rosbag import (
     EventArrayStream,
     available_topics,
@@ -83,7 +83,7 @@ def open_mvsec(
     return MvsecHdf5Source(data, gt, camera)
 
 
-class MvsecBagSource:
+class MvsecBagSource(SourceBase):
     """An MVSEC ``<seq>_data.bag`` with its ``<seq>_gt.bag``."""
 
     name = "mvsec"
@@ -185,7 +185,7 @@ class MvsecBagSource:
             self._gt.close()
 
 
-class MvsecHdf5Source:
+class MvsecHdf5Source(SourceBase):
     """An MVSEC ``<seq>_data.hdf5`` with its ``<seq>_gt.hdf5`` (local Cartographer poses; no GPS)."""
 
     name = "mvsec"
@@ -221,8 +221,7 @@ class MvsecHdf5Source:
 
     def poses(self) -> PoseTrack:
         if self.gt_path is None:
-            raise SourceError("MVSEC HDF5 files carry no GPS; give the matching _gt.hdf5 with --gt",
-                              path=self.data_path)
+            raise SourceError("MVSEC HDF5 files carry no GPS", path=self.data_path, fix="gt")
         with open_h5(self.gt_path) as gt:
             key = "davis/left/pose"
             if key not in gt or f"{key}_ts" not in gt:

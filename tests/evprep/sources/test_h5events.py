@@ -6,6 +6,7 @@ import pytest
 from click.testing import CliRunner
 
 from evprep.cli import main
+from evprep.cli.common import error_line
 from evprep.convert import convert
 from evprep.errors import ConfigError, FormatError, SourceError
 from evprep.events import EventChunk
@@ -160,7 +161,7 @@ def test_no_positions(tmp_path):
     path = write_dsec_events(tmp_path / "events.h5", make_events(100))
     with pytest.raises(SourceError) as err:
         H5EventsSource(path).poses()
-    assert str(err.value) == (
+    assert error_line(err.value) == (
         f"{path}: no positions: DSEC event files carry none; give --poses CSV with timestamp_us,latitude,longitude "
         "or timestamp_us,easting,northing"
     )
@@ -203,12 +204,13 @@ def test_cli_convert_h5(tmp_path):
     assert result.output.startswith(f"Error: {path}: no positions: DSEC event files carry none")
     result = CliRunner().invoke(main, ["convert", "h5", str(path), "-o", str(out), "--sensor-size", "640by480"])
     assert result.exit_code == 1
-    assert result.output == "Error: --sensor-size must be WIDTHxHEIGHT such as 640x480, got '640by480'\n"
+    assert result.output == ("Error: --sensor-size: expected WIDTHxHEIGHT with positive integers, such as 346x260, "
+                             "got '640by480'\n")
 
 
 def test_sensor_size_parsing_is_a_config_error():
-    from evprep.cli.convert import _parse_size
+    from evprep.config_tools import parse_size  # the one size parser --sensor-size uses
 
-    assert _parse_size("346x260") == (346, 260)
+    assert parse_size("346x260") == (346, 260)
     with pytest.raises(ConfigError):
-        _parse_size("0x260")
+        parse_size("0x260")
