@@ -10,6 +10,7 @@ from evprep.cli.convert import convert_brisbane, convert_ddd17, convert_h5, conv
 from evprep.cli.emulate import convert_robotcar, emulate_cmd
 from evprep.cli.export import export_cmd
 from evprep.cli.info import info_cmd
+from evprep.cli.prepare import prepare_cmd
 from evprep.cli.split import plot_cmd, split_cmd, stats_cmd, verify_cmd
 from evprep.cli.synth import synth_cmd
 
@@ -26,7 +27,8 @@ def convert() -> None:
 
 
 # -- commands that live in their own modules (one module per area) --------------------------------
-for _command in (info_cmd, split_cmd, stats_cmd, verify_cmd, plot_cmd, emulate_cmd, export_cmd, synth_cmd):
+for _command in (info_cmd, split_cmd, stats_cmd, verify_cmd, plot_cmd, emulate_cmd, export_cmd, synth_cmd,
+                 prepare_cmd):
     main.add_command(_command)
 for _command in (convert_mvsec, convert_ddd17, convert_brisbane, convert_h5, convert_robotcar):
     convert.add_command(_command)

@@ -1,0 +1,328 @@
+"""``evprep prepare`` as a library call: discover → convert every recording as a Dask task → split, stats, plot.
+
+``OUT/prepare.json`` is the run's ledger, rewritten atomically after every finished recording: for each
+recording the fingerprint of its inputs (size and mtime of every file, optionally a sha256), its options
+and the evprep version it was converted with. A rerun skips a recording whose entry matches and whose
+output is still the file that was written, so an interrupted run finishes where it stopped; the split is
+redone only when its inputs (the recordings, the split config) changed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from evprep import __version__
+from evprep.atomic import write_text_atomic
+from evprep.errors import ConfigError, EvprepError
+from evprep.manifest import MANIFEST_NAME
+from evprep.prepare.discover import RecordingJob
+from evprep.prepare.fingerprint import fingerprint
+from evprep.prepare.tasks import TMP_DIR, TaskResult, convert_recording
+from evprep.split.config import SplitConfig
+
+STATE_NAME = "prepare.json"
+STATE_FORMAT = "evprep-prepare"
+STATE_VERSION = 1
+RECORDINGS_DIR = "recordings"
+SHARDS_DIR = "shards"
+
+
+@dataclass(frozen=True)
+class ClusterOptions:
+    """Where the tasks run: an existing scheduler, or a LocalCluster of ``workers`` × ``threads_per_worker``."""
+
+    scheduler: str | None = None
+    workers: int | None = None
+    threads_per_worker: int | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("workers", "threads_per_worker"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ConfigError(f"--{name.replace('_', '-')} must be at least 1, got {value}")
+        if self.scheduler is not None and (self.workers is not None or self.threads_per_worker is not None):
+            raise ConfigError("--workers and --threads-per-worker size a local cluster; with --scheduler the "
+                              "cluster's own workers run the tasks")
+
+
+@dataclass(frozen=True)
+class LocalSizing:
+    workers: int
+    threads_per_worker: int
+    task_threads: int  # numpy/OpenCV threads inside one task
+
+
+def local_sizing(cores: int, recordings: int, workers: int | None, threads_per_worker: int | None) -> LocalSizing:
+    """Workers × concurrent tasks ≤ cores, and the cores left over go to each task's numeric libraries.
+
+    Conversion is mostly Python and single-threaded numpy under the GIL, so by default every core gets its own
+    worker process with one task slot; never more workers than recordings.
+    """
+    threads = threads_per_worker or 1
+    n = workers or max(1, min(cores // threads, recordings))
+    return LocalSizing(n, threads, max(1, cores // (n * threads)))
+
+
+@dataclass
+class PrepareSummary:
+    output: Path
+    converted: list[TaskResult] = field(default_factory=list)
+    up_to_date: list[str] = field(default_factory=list)
+    failed: list[TaskResult] = field(default_factory=list)
+    cancelled: list[str] = field(default_factory=list)
+    split_lines: list[str] = field(default_factory=list)
+    split_note: str = ""
+    wall_s: float = 0.0  # the conversion phase, first submit to last result
+    startup_s: float = 0.0  # starting or reaching the cluster
+
+    @property
+    def ok(self) -> bool:
+        return not self.failed and not self.cancelled
+
+    def lines(self) -> list[str]:
+        events = sum(r.events for r in self.converted)
+        task_s = sum(r.seconds for r in self.converted)
+        out = [f"prepared {self.output}: {len(self.converted)} converted ({events:,} events, {task_s:.1f} s of "
+               f"conversion in {self.wall_s:.1f} s), {len(self.up_to_date)} up to date, {len(self.failed)} failed"]
+        for r in self.failed:
+            out.append(f"  FAILED {r.name}: {r.error}")
+        if self.cancelled:
+            out.append(f"  not run (--fail-fast): {', '.join(self.cancelled)}")
+        out += self.split_lines
+        if self.split_note:
+            out.append(self.split_note)
+        return out
+
+
+# -- the ledger -----------------------------------------------------------------------------------------
+
+
+def read_state(out: Path) -> dict[str, Any]:
+    path = out / STATE_NAME
+    if not path.exists():
+        return {"format": STATE_FORMAT, "format_version": STATE_VERSION, "recordings": {}, "failed": {}}
+    try:
+        state = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise EvprepError(f"not a valid prepare ledger ({err}); delete it to start over", path=path) from None
+    if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
+        raise EvprepError(f"not an evprep prepare ledger (format {STATE_FORMAT!r} expected)", path=path)
+    state.setdefault("recordings", {})
+    state.setdefault("failed", {})
+    return state
+
+
+def write_state(out: Path, state: dict[str, Any]) -> None:
+    write_text_atomic(out / STATE_NAME, json.dumps(state, indent=2, sort_keys=True) + "\n", fsync=True)
+
+
+def job_identity(job: RecordingJob, with_hash: bool) -> dict[str, Any]:
+    """Everything that decides a recording's content: converter, inputs (+ fingerprints), options, version."""
+    return {"kind": job.kind, "inputs": job.inputs, "options": job.options, "evprep_version": __version__,
+            "fingerprint": {role: fingerprint(Path(p), with_hash=with_hash) for role, p in job.inputs.items()}}
+
+
+def _output_stamp(path: Path) -> dict[str, int]:
+    st = path.stat()
+    return {"size": st.st_size, "mtime_ns": st.st_mtime_ns}
+
+
+def is_up_to_date(entry: dict[str, Any] | None, identity: dict[str, Any], output: Path) -> bool:
+    if entry is None or not output.is_file():
+        return False
+    if any(entry.get(k) != v for k, v in identity.items()):
+        return False
+    return entry.get("output_stamp") == _output_stamp(output)
+
+
+# -- the cluster ---------------------------------------------------------------------------------------
+
+
+@contextmanager
+def dask_client(options: ClusterOptions, recordings: int, log: Callable[[str], None]) -> Iterator[tuple[Any, int]]:
+    """A ``distributed.Client`` (and the numeric threads per task) for the options; closed afterwards."""
+    import logging
+
+    from distributed import Client, LocalCluster
+
+    if options.scheduler is not None:
+        try:
+            client = Client(options.scheduler, timeout="20s")
+        except (OSError, TimeoutError) as err:
+            raise EvprepError(f"cannot reach the Dask scheduler: {' '.join(str(err).split())}",
+                              path=options.scheduler) from None
+        try:
+            n = len(client.scheduler_info().get("workers", {}))
+            log(f"cluster {options.scheduler}: {n} workers{_dashboard(client)}")
+            yield client, 1
+        finally:
+            client.close()
+        return
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    size = local_sizing(cores, recordings, options.workers, options.threads_per_worker)
+    env = {v: str(size.task_threads) for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+    # dashboard_address ":0": a free port, so that two runs on one machine do not collide.
+    with LocalCluster(n_workers=size.workers, threads_per_worker=size.threads_per_worker, processes=True,
+                      dashboard_address=":0", silence_logs=logging.ERROR, env=env) as cluster, \
+            Client(cluster) as client:
+        log(f"local cluster: {size.workers} workers × {size.threads_per_worker} threads "
+            f"({size.task_threads} numeric threads per task, {cores} cores){_dashboard(client)}")
+        yield client, size.task_threads
+
+
+def _dashboard(client: Any) -> str:
+    import importlib.util
+
+    # The scheduler registers its dashboard service even without bokeh, but then serves no pages.
+    services = client.scheduler_info().get("services", {})
+    if "dashboard" not in services or importlib.util.find_spec("bokeh") is None:
+        return ", no dashboard (pip install bokeh for one)"
+    return f", dashboard {client.dashboard_link}"
+
+
+# -- the run -------------------------------------------------------------------------------------------
+
+
+def prepare(
+    jobs: Sequence[RecordingJob], out: Path, split_cfg: SplitConfig | None, *, cluster: ClusterOptions,
+    fail_fast: bool = False, split_anyway: bool = False, with_hash: bool = False, progress: bool = True,
+    log: Callable[[str], None] = lambda line: None, dataset: str = "",
+) -> PrepareSummary:
+    """Convert ``jobs`` into ``out/recordings`` (skipping those up to date), then split into ``out/shards``.
+
+    ``split_cfg`` None: no split. With failures the split is skipped unless ``split_anyway`` (a split of
+    fewer recordings is a different dataset: better to fix the damaged file and rerun).
+    """
+    out = Path(out).resolve()  # workers may run in another folder, or on another machine
+    if out.exists() and not out.is_dir():
+        raise EvprepError("exists and is not a folder", path=out)
+    rec_dir = out / RECORDINGS_DIR
+    rec_dir.mkdir(parents=True, exist_ok=True)
+    state = read_state(out)
+    state["dataset"] = dataset
+    summary = PrepareSummary(out)
+    identities = {job.name: job_identity(job, with_hash) for job in jobs}
+    todo = [j for j in jobs if not is_up_to_date(state["recordings"].get(j.name), identities[j.name],
+                                                   rec_dir / f"{j.name}.h5")]
+    summary.up_to_date = [j.name for j in jobs if j not in todo]
+    if todo:
+        _clear_scratch(rec_dir)
+        _run_tasks(todo, out, state, identities, summary, cluster=cluster, fail_fast=fail_fast, progress=progress,
+                   log=log, done_before=len(summary.up_to_date))
+        _clear_scratch(rec_dir)
+    write_state(out, state)
+    if split_cfg is None:
+        summary.split_note = "split: not run (--no-split)"
+    elif not summary.ok and not split_anyway:
+        summary.split_note = (f"split: skipped because {len(summary.failed) + len(summary.cancelled)} recording(s) "
+                              "did not convert (fix them and rerun, or pass --split-anyway)")
+    else:
+        names = [j.name for j in jobs if j.name in state["recordings"]]
+        _split(out, names, split_cfg, state, summary, progress)
+    return summary
+
+
+def _clear_scratch(rec_dir: Path) -> None:
+    """Temporary files of attempts that were killed (a worker lost, a run interrupted)."""
+    scratch = rec_dir / TMP_DIR
+    if scratch.is_dir():
+        for entry in scratch.iterdir():
+            entry.unlink(missing_ok=True)
+        scratch.rmdir()
+
+
+def _run_tasks(todo: list[RecordingJob], out: Path, state: dict[str, Any], identities: dict[str, dict[str, Any]],
+               summary: PrepareSummary, *, cluster: ClusterOptions, fail_fast: bool, progress: bool,
+               log: Callable[[str], None], done_before: int) -> None:
+    from dask.base import tokenize
+    from distributed import as_completed
+
+    rec_dir = out / RECORDINGS_DIR
+    t0 = time.perf_counter()
+    with dask_client(cluster, len(todo), log) as (client, task_threads):
+        summary.startup_s = time.perf_counter() - t0
+        started = time.perf_counter()
+        futures = {}
+        for job in todo:
+            # The key is the recording and its identity: a resubmission of the same work is the same task.
+            key = f"convert-{job.name}-{tokenize(job.name, identities[job.name])}"
+            future = client.submit(convert_recording, job, str(rec_dir / f"{job.name}.h5"), task_threads,
+                                   key=key, pure=False)
+            futures[future] = job
+        bar = tqdm(total=done_before + len(todo), initial=done_before, desc="recordings", unit="rec",
+                   disable=not progress)
+        events = 0
+        pending = as_completed(list(futures))
+        for future in pending:
+            job = futures[future]
+            result = _result_of(future, job)
+            if result.ok:
+                output = rec_dir / f"{job.name}.h5"
+                state["recordings"][job.name] = {**identities[job.name], **_ledger_fields(result),
+                                                 "output": f"{RECORDINGS_DIR}/{job.name}.h5",
+                                                 "output_stamp": _output_stamp(output)}
+                state["failed"].pop(job.name, None)
+                summary.converted.append(result)
+                events += result.events
+            else:
+                state["recordings"].pop(job.name, None)
+                state["failed"][job.name] = {"error": result.error, **identities[job.name]}
+                summary.failed.append(result)
+            write_state(out, state)
+            for warning in result.warnings:
+                log(f"Warning: {warning}")
+            bar.set_postfix_str(f"{events:,} events, {len(summary.failed)} failed")
+            bar.update(1)
+            if not result.ok and fail_fast:
+                for other in futures:
+                    if not other.done():
+                        other.cancel()
+                        summary.cancelled.append(futures[other].name)
+                break
+        bar.close()
+        summary.wall_s = time.perf_counter() - started
+    summary.cancelled.sort()
+
+
+def _result_of(future: Any, job: RecordingJob) -> TaskResult:
+    try:
+        return future.result()
+    except Exception as err:  # the task itself never raises: this is the cluster giving up (e.g. KilledWorker)
+        text = " ".join(str(err).split())
+        return TaskResult(job.name, ok=False, error=f"{job.main_input}: the cluster lost the task "
+                                                     f"({type(err).__name__}: {text})")
+
+
+def _ledger_fields(result: TaskResult) -> dict[str, Any]:
+    fields = asdict(result)
+    return {k: fields[k] for k in ("events", "frames", "seconds", "worker", "lines")}
+
+
+def _split(out: Path, names: list[str], cfg: SplitConfig, state: dict[str, Any], summary: PrepareSummary,
+           progress: bool) -> None:
+    from evprep.split.pipeline import build_split
+    from evprep.split.plots import plot_shard_dir
+
+    shards = out / SHARDS_DIR
+    inputs = {"config_hash": cfg.hash(), "evprep_version": __version__,
+              "recordings": {n: state["recordings"][n]["output_stamp"] for n in names}}
+    if state.get("split", {}).get("inputs") == inputs and (shards / MANIFEST_NAME).is_file():
+        summary.split_note = f"split: {shards} is up to date"
+        return
+    state.pop("split", None)
+    write_state(out, state)
+    recordings = [out / RECORDINGS_DIR / f"{n}.h5" for n in names]
+    result = build_split(recordings, shards, cfg, overwrite=True, progress=progress)
+    plot = plot_shard_dir(shards, shards / "split.png")
+    summary.split_lines = [*result.lines(), f"  stats {shards / 'stats.csv'}, map {plot}"]
+    state["split"] = {"inputs": inputs, "shards": SHARDS_DIR}
+    write_state(out, state)
