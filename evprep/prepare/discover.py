@@ -155,6 +155,8 @@ def discover(dataset: str, root: Path, options: dict[str, Any] | None = None,
     if not jobs:
         raise EvprepError(f"no {dataset} recordings found ({WHAT_IS_FOUND[dataset]})", path=root)
     _check_unique(jobs, root)
+    for job in jobs:
+        _check_inputs(job)
     return sorted(jobs, key=lambda j: j.name)
 
 
@@ -165,6 +167,18 @@ WHAT_IS_FOUND = {
     "brisbane": "expected .parquet or .bag event files with an .nmea file each",
     "catalog": "the catalog has no [[recording]] entries",
 }
+
+
+def _check_inputs(job: RecordingJob) -> None:
+    for role, value in job.inputs.items():
+        path = Path(value)
+        if path.exists():
+            continue
+        if job.kind == "mvsec" and role == "gt":
+            raise EvprepError(f"no {path.name} beside it: MVSEC sequences come as <seq>_data + <seq>_gt pairs",
+                              path=job.inputs["data"])
+        raise EvprepError(f"no such {'folder' if role == 'traversal' else 'file'} (the {role} of recording "
+                          f"{job.name!r})", path=path)
 
 
 def _check_unique(jobs: list[RecordingJob], root: Path) -> None:
@@ -196,10 +210,7 @@ def find_mvsec(root: Path) -> list[RecordingJob]:
             if not path.name.endswith(f"_data{ext}"):
                 continue
             seq = path.name[: -len(f"_data{ext}")]
-            gt = path.with_name(f"{seq}_gt{ext}")
-            if not gt.is_file():
-                raise EvprepError(f"no {gt.name} beside it: MVSEC sequences come as <seq>_data + <seq>_gt pairs",
-                                  path=path)
+            gt = path.with_name(f"{seq}_gt{ext}")  # checked once the selection (--only) is made
             if seq in by_name and ext == ".hdf5":
                 continue
             by_name[seq] = RecordingJob(seq, "mvsec", {"data": str(path), "gt": str(gt)})

@@ -4,7 +4,9 @@
 #   RECIPE.sh --tiny [OUT]        the tiny CI size (evprep.synth.tiny.make_tiny_dataset, a few training steps)
 # Environment: DEVICE (cpu|cuda, default cpu), SYNTH_PRESET (default small), JOBS (synth processes, default 2),
 # PREPARED_SHARDS (the MVSEC recipes and ablations: use this shard directory instead of preparing one),
-# TRAIN_OVERRIDES (space-separated section.key=value added to every training, e.g. "train.epochs=1").
+# TRAIN_OVERRIDES (space-separated section.key=value added to every training, e.g. "train.epochs=1"),
+# PREPARE_ARGS (space-separated flags added to every `evprep prepare`, e.g. "--scheduler tcp://HOST:8786" to
+# convert on a Dask cluster, or "--workers 8"; docs/prepare.md).
 # Every step is skipped when its output exists, so an interrupted recipe continues where it stopped.
 set -euo pipefail
 RECIPES="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
@@ -81,6 +83,16 @@ synth_sample() {
   fi
 }
 
+# prepare_recordings DATASET ROOT [flags]: convert every recording of ROOT into OUT/recordings with
+# `evprep prepare` (in parallel; the recordings already converted are skipped), without its split: the recipes
+# split with their own settings (split_once)
+prepare_recordings() {
+  local dataset="$1" root="$2"; shift 2
+  local extra=()
+  read -r -a extra <<< "${PREPARE_ARGS:-}"
+  evprep prepare "$dataset" "$root" -o "$OUT" --no-split -q "$@" ${extra[@]+"${extra[@]}"}
+}
+
 # tiny_shards DIR: the tiny synthetic shard directory DIR/shards (2 traversals trav0, trav1; 64×48)
 tiny_shards() {
   if [ ! -f "$1/shards/manifest.json" ]; then
@@ -112,25 +124,18 @@ prepare_mvsec() {
   SHARDS="$OUT/shards"
   if [ -n "${PREPARED_SHARDS:-}" ]; then SHARDS="$PREPARED_SHARDS"; return; fi  # shared by several recipes
   if [ "$MODE" = tiny ]; then tiny_shards "$OUT/tiny"; SHARDS="$OUT/tiny/shards"; return; fi
-  local pairs=() data gt name
+  local root only=() name
   if [ "$MODE" = sample ]; then
     synth_sample mvsec
-    for data in "$OUT"/raw/mvsec/*_data.bag; do pairs+=("$data" "${data%_data.bag}_gt.bag"); done
+    root="$OUT/raw/mvsec"
   else
-    for name in "${MVSEC_SEQUENCES[@]}"; do
-      for ext in bag hdf5; do
-        if [ -f "$ROOT/${name}_data.$ext" ]; then pairs+=("$ROOT/${name}_data.$ext" "$ROOT/${name}_gt.$ext"); break; fi
-      done
-    done
-    [ ${#pairs[@]} -gt 0 ] || { echo "Error: $ROOT: none of ${MVSEC_SEQUENCES[*]} (<seq>_data.bag + <seq>_gt.bag)" >&2; exit 1; }
+    root="$ROOT"
+    for name in "${MVSEC_SEQUENCES[@]}"; do only+=(--only "$name"); done
   fi
-  mkdir -p "$OUT/recordings"
-  local recs=() i
-  for ((i = 0; i < ${#pairs[@]}; i += 2)); do
-    data="${pairs[i]}"; gt="${pairs[i+1]}"
-    name="$(basename "$data")"; name="${name%_data.*}"
-    [ -f "$OUT/recordings/$name.h5" ] || evprep convert mvsec "$data" --gt "$gt" -o "$OUT/recordings/$name.h5" -q
-    recs+=("$OUT/recordings/$name.h5")
+  prepare_recordings mvsec "$root" "${only[@]+"${only[@]}"}"
+  local recs=()
+  for name in "$OUT"/recordings/*.h5; do
+    if [ "$MODE" = sample ] || [[ " ${MVSEC_SEQUENCES[*]} " == *" $(basename "$name" .h5) "* ]]; then recs+=("$name"); fi
   done
   if [ "$MODE" = sample ]; then
     split_once "$SHARDS" "$ROOT_DIR/pipelines/mvsec.toml" "${recs[@]}" -- "${SAMPLE_SPLIT[@]}"

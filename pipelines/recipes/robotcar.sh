@@ -35,11 +35,8 @@ else
     [ -f "$CONDITIONS" ] || { echo "Error: $CONDITIONS: missing (lines '<traversal folder>,<condition>')" >&2; exit 1; }
   fi
   SPLIT_CONFIG="$ROOT_DIR/pipelines/robotcar.toml"
-  while IFS=, read -r trav cond; do
-    [ -n "$trav" ] || continue
-    rec="$OUT/recordings/$cond-$trav.h5"
-    [ -f "$rec" ] || evprep convert robotcar "$TRAVERSALS/$trav" -o "$rec" -q
-  done < "$CONDITIONS"
+  # every traversal of conditions.csv → OUT/recordings/<condition>-<traversal>.h5, in parallel
+  prepare_recordings robotcar "$TRAVERSALS"
 fi
 
 all=("$OUT"/recordings/*.h5)

@@ -31,14 +31,8 @@ replace(tiny_config(seed=1), test_fraction=1.0, phi_m=60.0), overwrite=True, pro
 else
   if [ "$MODE" = sample ]; then synth_sample ddd17; SRC="$OUT/raw/ddd17"; FLAGS=("${SAMPLE_SPLIT[@]}")
   else SRC="$ROOT"; FLAGS=(); fi
-  mkdir -p "$OUT/recordings"
-  recs=()
-  for f in "$SRC"/*.hdf5; do
-    [ -f "$f" ] || { echo "Error: $SRC: no .hdf5 recordings" >&2; exit 1; }
-    rec="$OUT/recordings/$(basename "$f" .hdf5).h5"
-    [ -f "$rec" ] || evprep convert ddd17 "$f" -o "$rec" -q
-    recs+=("$rec")
-  done
+  prepare_recordings ddd17 "$SRC"  # every rec*.hdf5 below SRC → OUT/recordings/rec*.h5, in parallel
+  recs=("$OUT"/recordings/*.h5)
   split_once "$SHARDS" "$ROOT_DIR/pipelines/ddd17.toml" "${recs[@]}" -- ${FLAGS[@]+"${FLAGS[@]}"}
 fi
 phi="$(python -c "import json, sys; print(json.load(open(sys.argv[1]))['thresholds']['phi_m'])" "$SHARDS/manifest.json")"

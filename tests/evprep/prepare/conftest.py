@@ -34,7 +34,7 @@ hard_negatives = 2
 shard_bins = 16
 """
 COPIES = {"mvsec": ("day1", "day2"), "ddd17": ("day1", "day2"), "brisbane": ("day1", "day2"),
-          "robotcar": ("day1", "day2", "day3", "day4")}
+          "robotcar": ("day1", "day2", "day3")}
 
 
 @dataclass(frozen=True)

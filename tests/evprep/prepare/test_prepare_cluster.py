@@ -117,7 +117,7 @@ def test_external_cluster_survives_a_killed_worker(cluster, sample: Sample, refe
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, stdout + stderr
-    assert stdout.splitlines()[0].startswith(f"prepared {out}: 4 converted (")
+    assert stdout.splitlines()[0].startswith(f"prepared {out}: {len(COPIES['robotcar'])} converted (")
     assert [w.poll() is not None for w in workers].count(True) == 1
     _check_complete(out, sample, reference)
     ran_on = {entry["worker"] for entry in json.loads((out / "prepare.json").read_text())["recordings"].values()}
@@ -138,13 +138,13 @@ def test_interrupted_run_resumes_to_the_same_result(sample: Sample, reference, t
     assert proc.returncode == 130, stderr
     assert "Interrupted; partial output was removed." in stderr
     done = json.loads((out / "prepare.json").read_text())["recordings"]
-    assert 1 <= len(done) < 4
+    assert 1 <= len(done) < len(COPIES["robotcar"])
     assert not (out / "shards" / "manifest.json").exists()
 
     rerun = _prepare_process(args)
     stdout, stderr = rerun.communicate(timeout=300)
     assert rerun.returncode == 0, stdout + stderr
     first = stdout.splitlines()[0]
-    assert first.startswith(f"prepared {out}: {4 - len(done)} converted (")
+    assert first.startswith(f"prepared {out}: {len(COPIES['robotcar']) - len(done)} converted (")
     assert first.endswith(f", {len(done)} up to date, 0 failed")
     _check_complete(out, sample, reference)
