@@ -1,11 +1,13 @@
-"""Every command has help text and is documented in the README (sqlite-utils' rule)."""
+"""Every command has help text and is documented in the README or a page of docs/ (sqlite-utils' rule)."""
 
 from pathlib import Path
 
 import click
 import pytest
 
-README = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+ROOT = Path(__file__).resolve().parents[1]
+# The README is a landing page; commands are documented there or on their page under docs/.
+README = "\n".join(p.read_text() for p in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))])
 
 
 def command_paths(group: click.Group, prefix: str):

@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import click
 import pytest
 from click.testing import CliRunner
 
@@ -163,3 +164,12 @@ def test_cli_errors_are_one_line(args: list[str], message: str, tmp_path: Path):
     assert result.exit_code == 1
     assert result.output.strip().splitlines() == [message.format(**fill)]
     assert not (tmp_path / "out").exists()
+
+
+def test_every_option_of_prepare_is_documented():
+    from evprep.cli.prepare import prepare_cmd
+
+    page = (Path(__file__).resolve().parents[3] / "docs" / "prepare.md").read_text()
+    for param in prepare_cmd.params:
+        names = param.opts if isinstance(param, click.Option) else [param.human_readable_name]
+        assert any(f"`{name}" in page or f", {name}" in page for name in names), f"{names} not in docs/prepare.md"
