@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import click
@@ -43,17 +44,15 @@ def prepare_cmd(dataset: str, root: Path, output: Path, config_file: Path | None
     if no_split and split_anyway:
         raise EvprepError("--no-split and --split-anyway contradict each other; give one")
     config = config_file or default_config(dataset)
-    options = load_prepare_options(config, dataset) if config is not None and dataset != "catalog" else (
-        load_prepare_options(config, "catalog") if config is not None else {})
+    options = load_prepare_options(config, dataset)
     jobs = discover(dataset, root, options, only)
     split_cfg = None if no_split else build_config(config)
-    echo = tqdm.write if not quiet else click.echo
 
     def log(line: str) -> None:
         if line.startswith("Warning:"):
-            click.echo(line, err=True)
+            tqdm.write(line, file=sys.stderr)
         elif not quiet:
-            echo(line)
+            tqdm.write(line, file=sys.stdout)
 
     log(f"{len(jobs)} {dataset} recordings under {root}" + (f", config {config}" if config else ""))
     summary = prepare(jobs, output, split_cfg, cluster=cluster, fail_fast=fail_fast, split_anyway=split_anyway,

@@ -99,8 +99,15 @@ def parse_sensor_size(value: str | None) -> tuple[int, int] | None:
     return width, height
 
 
+def check_dataset(dataset: str) -> str:
+    if dataset not in DATASETS:
+        raise ConfigError(f"unknown dataset {dataset!r}; choose one of {', '.join(DATASETS)}")
+    return dataset
+
+
 def load_prepare_options(config: Path | None, kind: str) -> dict[str, Any]:
     """The ``[prepare]`` table of a dataset's TOML config: conversion options for every recording."""
+    check_dataset(kind)
     if config is None:
         return {}
     try:
@@ -136,8 +143,7 @@ def default_config(dataset: str) -> Path | None:
 def discover(dataset: str, root: Path, options: dict[str, Any] | None = None,
              only: Sequence[str] = ()) -> list[RecordingJob]:
     """The recordings of ``dataset`` under ``root`` (a catalog TOML file for ``catalog``), sorted by name."""
-    if dataset not in DATASETS:
-        raise ConfigError(f"unknown dataset {dataset!r}; choose one of {', '.join(DATASETS)}")
+    check_dataset(dataset)
     root = Path(root).resolve()  # workers may run in another folder
     if dataset == "catalog":
         if not root.is_file():

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -233,11 +234,7 @@ def prepare(
 
 def _clear_scratch(rec_dir: Path) -> None:
     """Temporary files of attempts that were killed (a worker lost, a run interrupted)."""
-    scratch = rec_dir / TMP_DIR
-    if scratch.is_dir():
-        for entry in scratch.iterdir():
-            entry.unlink(missing_ok=True)
-        scratch.rmdir()
+    shutil.rmtree(rec_dir / TMP_DIR, ignore_errors=True)
 
 
 def _run_tasks(todo: list[RecordingJob], out: Path, state: dict[str, Any], identities: dict[str, dict[str, Any]],
@@ -261,36 +258,49 @@ def _run_tasks(todo: list[RecordingJob], out: Path, state: dict[str, Any], ident
         bar = tqdm(total=done_before + len(todo), initial=done_before, desc="recordings", unit="rec",
                    disable=not progress)
         events = 0
-        pending = as_completed(list(futures))
-        for future in pending:
-            job = futures[future]
-            result = _result_of(future, job)
-            if result.ok:
-                output = rec_dir / f"{job.name}.h5"
-                state["recordings"][job.name] = {**identities[job.name], **_ledger_fields(result),
-                                                 "output": f"{RECORDINGS_DIR}/{job.name}.h5",
-                                                 "output_stamp": _output_stamp(output)}
-                state["failed"].pop(job.name, None)
-                summary.converted.append(result)
-                events += result.events
-            else:
-                state["recordings"].pop(job.name, None)
-                state["failed"][job.name] = {"error": result.error, **identities[job.name]}
-                summary.failed.append(result)
-            write_state(out, state)
-            for warning in result.warnings:
-                log(f"Warning: {warning}")
+        recorded: set[str] = set()
+        for future in as_completed(list(futures)):
+            recorded.add(future.key)
+            result = _record(future, futures[future], out, state, identities, summary, log)
+            events += result.events
             bar.set_postfix_str(f"{events:,} events, {len(summary.failed)} failed")
             bar.update(1)
             if not result.ok and fail_fast:
-                for other in futures:
-                    if not other.done():
+                # Finished recordings still count; the others are cancelled (a running one may finish on a
+                # remote worker after we leave: its file then has no ledger entry and is converted again).
+                for other, job in futures.items():
+                    if other.key in recorded:
+                        continue
+                    if other.done():
+                        _record(other, job, out, state, identities, summary, log)
+                    else:
                         other.cancel()
-                        summary.cancelled.append(futures[other].name)
+                        summary.cancelled.append(job.name)
                 break
         bar.close()
         summary.wall_s = time.perf_counter() - started
     summary.cancelled.sort()
+
+
+def _record(future: Any, job: RecordingJob, out: Path, state: dict[str, Any],
+            identities: dict[str, dict[str, Any]], summary: PrepareSummary, log: Callable[[str], None]) -> TaskResult:
+    """Put a finished task's result into the ledger (written at once) and the summary."""
+    result = _result_of(future, job)
+    if result.ok:
+        output = out / RECORDINGS_DIR / f"{job.name}.h5"
+        state["recordings"][job.name] = {**identities[job.name], **_ledger_fields(result),
+                                         "output": f"{RECORDINGS_DIR}/{job.name}.h5",
+                                         "output_stamp": _output_stamp(output)}
+        state["failed"].pop(job.name, None)
+        summary.converted.append(result)
+    else:
+        state["recordings"].pop(job.name, None)
+        state["failed"][job.name] = {"error": result.error, **identities[job.name]}
+        summary.failed.append(result)
+    write_state(out, state)
+    for warning in result.warnings:
+        log(f"Warning: {warning}")
+    return result
 
 
 def _result_of(future: Any, job: RecordingJob) -> TaskResult:
