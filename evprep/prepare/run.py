@@ -249,7 +249,9 @@ def _run_tasks(todo: list[RecordingJob], out: Path, state: dict[str, Any], ident
         summary.startup_s = time.perf_counter() - t0
         started = time.perf_counter()
         futures = {}
-        for job in todo:
+        # Largest inputs first (Dask starts tasks roughly in submission order): the long recordings do not
+        # end up alone in a last wave while the other workers idle.
+        for job in sorted(todo, key=lambda j: -_input_size(identities[j.name])):
             # The key is the recording and its identity: a resubmission of the same work is the same task.
             key = f"convert-{job.name}-{tokenize(job.name, identities[job.name])}"
             future = client.submit(convert_recording, job, str(rec_dir / f"{job.name}.h5"), task_threads,
@@ -280,6 +282,10 @@ def _run_tasks(todo: list[RecordingJob], out: Path, state: dict[str, Any], ident
         bar.close()
         summary.wall_s = time.perf_counter() - started
     summary.cancelled.sort()
+
+
+def _input_size(identity: dict[str, Any]) -> int:
+    return sum(int(f.get("size", 0)) for f in identity["fingerprint"].values())
 
 
 def _record(future: Any, job: RecordingJob, out: Path, state: dict[str, Any],
@@ -314,7 +320,7 @@ def _result_of(future: Any, job: RecordingJob) -> TaskResult:
 
 def _ledger_fields(result: TaskResult) -> dict[str, Any]:
     fields = asdict(result)
-    return {k: fields[k] for k in ("events", "frames", "seconds", "worker", "lines")}
+    return {k: fields[k] for k in ("events", "frames", "seconds", "cpu_seconds", "worker", "lines")}
 
 
 def _split(out: Path, names: list[str], cfg: SplitConfig, state: dict[str, Any], summary: PrepareSummary,

@@ -35,7 +35,8 @@ class TaskResult:
     ok: bool
     events: int = 0
     frames: int = 0
-    seconds: float = 0.0  # the conversion itself, measured inside the worker
+    seconds: float = 0.0  # the conversion itself, measured inside the worker (wall)
+    cpu_seconds: float = 0.0  # CPU time of the worker process meanwhile (robust to other jobs' load)
     lines: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     error: str = ""
@@ -64,6 +65,7 @@ def convert_recording(job: RecordingJob, output: str, threads: int = 1) -> TaskR
     tmp = tmp_dir / f"{final.stem}.{uuid.uuid4().hex[:12]}.h5"
     worker = f"{socket.gethostname()}:{os.getpid()}"
     started = time.perf_counter()
+    cpu_started = time.process_time()
     try:
         summary, extra, warnings = _CONVERTERS[job.kind](job, tmp)
         os.replace(tmp, final)
@@ -79,7 +81,8 @@ def convert_recording(job: RecordingJob, output: str, threads: int = 1) -> TaskR
         tmp.unlink(missing_ok=True)
     lines = [line.replace(str(tmp), str(final)) for line in summary.lines()] + extra
     return TaskResult(job.name, ok=True, events=summary.events, frames=summary.frames,
-                      seconds=time.perf_counter() - started, lines=lines, warnings=warnings, worker=worker)
+                      seconds=time.perf_counter() - started, cpu_seconds=time.process_time() - cpu_started,
+                      lines=lines, warnings=warnings, worker=worker)
 
 
 def _common(job: RecordingJob) -> dict[str, Any]:

@@ -35,8 +35,13 @@ def make_raw(work: Path, dataset: str, n: int) -> Path:
     raw = work / "raw"
     write_sample(raw, preset="tiny", formats=(dataset,))
     d = raw / dataset
+    for extra in sorted(d.glob("day*")):  # exactly n recordings, also when --work held more
+        if int(extra.name[3:].split("_")[0].split(".")[0]) > n:
+            shutil.rmtree(extra) if extra.is_dir() else extra.unlink()
     for k in range(2, n + 1):
         name = f"day{k}"
+        if any(d.glob(f"{name}*")):  # kept from an earlier run (--work)
+            continue
         if dataset == "robotcar":
             shutil.copytree(d / "day1", d / name)
         elif dataset == "mvsec":
@@ -66,7 +71,7 @@ def sequential_loop(root: Path, dataset: str, out: Path) -> float:
     return time.perf_counter() - t0
 
 
-def run_prepare(root: Path, dataset: str, out: Path, workers: int) -> tuple[float, float, list[float]]:
+def run_prepare(root: Path, dataset: str, out: Path, workers: int) -> tuple[float, list[float], list[float]]:
     jobs = discover(dataset, root)
     t0 = time.perf_counter()
     summary = prepare(jobs, out, None, cluster=ClusterOptions(workers=workers), progress=False, dataset=dataset)
@@ -74,7 +79,7 @@ def run_prepare(root: Path, dataset: str, out: Path, workers: int) -> tuple[floa
     assert summary.ok and len(summary.converted) == len(jobs)
     print(f"  prepare, {workers} worker(s): {total:.2f} s in all = cluster start {summary.startup_s:.2f} s + "
           f"conversion phase {summary.wall_s:.2f} s (+ discovery, ledger, shutdown)")
-    return summary.wall_s, summary.startup_s, [r.seconds for r in summary.converted]
+    return summary.wall_s, [r.seconds for r in summary.converted], [r.cpu_seconds for r in summary.converted]
 
 
 def images_per_traversal(root: Path) -> int:
@@ -98,8 +103,8 @@ def main() -> None:
         shutil.rmtree(work / d, ignore_errors=True)
     seq_s = sequential_loop(root, args.dataset, work / "seq")
     print(f"  baseline, {n} sequential `evprep convert` processes: {seq_s:.2f} s ({seq_s / n:.2f} s per recording)")
-    wall1, _, tasks1 = run_prepare(root, args.dataset, work / "w1", 1)
-    wall2, _, tasks2 = run_prepare(root, args.dataset, work / "w2", 2)
+    wall1, tasks1, cpu1 = run_prepare(root, args.dataset, work / "w1", 1)
+    wall2, tasks2, _ = run_prepare(root, args.dataset, work / "w2", 2)
     task_sum = sum(tasks1)
     overhead = (wall1 - task_sum) / n
     print(f"  per task (1 worker): conversion inside the worker {task_sum / n:.3f} s, wall {wall1 / n:.3f} s, "
@@ -112,7 +117,8 @@ def main() -> None:
     if args.dataset == "robotcar":
         images = images_per_traversal(root)
         print(f"  RobotCar: {images} images (1280×960 Bayer → 346×260 events) per traversal, "
-              f"{1e3 * task_sum / (n * images):.1f} ms per image in a task (1 worker)")
+              f"{1e3 * task_sum / (n * images):.1f} ms wall and {1e3 * sum(cpu1) / (n * images):.1f} ms CPU per "
+              "image in a task (1 worker; whole conversion, fixed costs included)")
     if args.work is None:
         shutil.rmtree(work, ignore_errors=True)
 
