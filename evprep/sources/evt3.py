@@ -33,7 +33,10 @@ by a 4096-entry table of set-bit positions.
 
 from __future__ import annotations
 
+import functools
+import sys
 from dataclasses import dataclass, field
+from types import ModuleType
 
 import numpy as np
 
@@ -42,8 +45,12 @@ TIME_HIGH, PADDING, EXT_TRIGGER, OTHERS, CONTINUED_12 = 8, 9, 10, 14, 15
 UNDEFINED_CODES = (1, 11, 12, 13)
 HIGH_ROLLOVER_MIN_FALL = 10  # the codecs' rule: a TIME_HIGH that falls by ≤ 10 is jitter, not a rollover
 ROLLOVER_US = 1 << 24
-CACHE_WORDS = 1 << 15  # words decoded per numpy pass (see Evt3Decoder.decode)
-_POSITION_KEYS = np.arange(CACHE_WORDS + 3, dtype=np.int32) << 12  # fits: (2^15 + 3) << 12 < 2^31
+CACHE_WORDS = 1 << 15  # words decoded per numpy pass (see Evt3Decoder.decode); at most 2^16 - 1
+_POSITION_KEYS = np.arange(1, CACHE_WORDS + 1, dtype=np.uint32) << 16  # (position + 1) << 16 fits uint32
+_LOW_HALF = 0 if sys.byteorder == "little" else 1  # which uint16 of a uint32 holds its low 16 bits
+_VECTOR_BITS = (1 << VECT_BASE_X) | (1 << VECT_12) | (1 << VECT_8)
+_UNDEFINED_BITS = sum(1 << c for c in UNDEFINED_CODES)
+_NO_WORDS = np.empty(0, np.intp)
 
 
 
@@ -85,40 +92,67 @@ class Evt3Decoder:
     counts: dict[str, int] = field(default_factory=lambda: {"evt3_words_undefined": 0,
                                                             "events_out_of_bounds": 0,
                                                             "evt3_words_before_time": 0})
+    use_numba: bool = True  # the compiled loop when numba is installed; False: always the numpy path
+    _scratch: np.ndarray = field(default_factory=lambda: np.empty(0, np.uint32), repr=False)
+    _scratch_keys: np.ndarray = field(default_factory=lambda: np.empty(0, np.uint32), repr=False)
 
     def decode(self, words: np.ndarray) -> Evt3Events:
         """Decode ``words`` (uint16, little-endian values) continuing the state of the previous call.
 
-        Long arrays are decoded in pieces of :data:`CACHE_WORDS`: the temporaries then stay in the CPU
-        cache, which measured 1.7× faster than one pass over a 1 M-word batch (bench_rosbag.py).
+        With numba installed (and ``use_numba``) one compiled loop decodes them; otherwise numpy does, in
+        pieces of :data:`CACHE_WORDS`: the temporaries then stay in the CPU cache, which measured 1.7×
+        faster than one pass over a 1 M-word batch (bench_rosbag.py). Both give the same events.
         """
         words = np.asarray(words, np.uint16)
+        if self.use_numba and (kernel := compiled_kernel()) is not None:
+            return self._decode_compiled(kernel, words)
         if len(words) <= CACHE_WORDS:
             return self._decode_piece(words)
         parts = [self._decode_piece(words[lo : lo + CACHE_WORDS]) for lo in range(0, len(words), CACHE_WORDS)]
         return Evt3Events(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("x", "y", "t", "p")))
+
+    def _decode_compiled(self, kernel: ModuleType, words: np.ndarray) -> Evt3Events:
+        """The compiled loops: the plain one (no vector words, time known) or the one for any words."""
+        state = np.array([self.time_valid, self.seen_high, self.high, self.low, self.y, self.base_x,
+                          self.vector_polarity], np.int64)
+        counts = np.zeros(3, np.int64)
+        present = int(np.bitwise_or.reduce(np.left_shift(np.uint16(1), words >> 12))) if len(words) else 0
+        plain = self.time_valid and not present & _VECTOR_BITS
+        # plain: ≤ one event per word, + 1: every word writes a slot (untouched pages cost no memory)
+        room = len(words) + 1 if plain else kernel.event_capacity(words)
+        x, y = np.empty(room, np.uint16), np.empty(room, np.uint16)
+        t, p = np.empty(room, np.int64), np.empty(room, np.uint8)
+        n = (kernel.decode_plain if plain else kernel.decode_words)(words, self.width, self.height, state, counts,
+                                                                    x, y, t, p)
+        if plain and present & _UNDEFINED_BITS:
+            counts[0] = np.count_nonzero(np.isin(words >> 12, UNDEFINED_CODES))
+        self.time_valid, self.seen_high = bool(state[0]), bool(state[1])
+        self.high, self.low, self.y, self.base_x, self.vector_polarity = (int(v) for v in state[2:])
+        for key, value in zip(("evt3_words_undefined", "events_out_of_bounds", "evt3_words_before_time"), counts,
+                              strict=True):
+            self.counts[key] += int(value)
+        return Evt3Events(x[:n], y[:n], t[:n], p[:n])
 
     def _decode_piece(self, words: np.ndarray) -> Evt3Events:
         code = words >> 12
         start = self._first_timed_word(code)
         if start:
             self.counts["evt3_words_before_time"] += start
-            self._word_states(words[:start], code[:start], rows=False)  # only the clock runs on
+            self._states_at(words[:start], code[:start], _NO_WORDS, rows=False)  # only the clock runs on
             words, code = words[start:], code[start:]
         if len(words) == 0:
             return _empty()
-        per_code = np.bincount(code, minlength=16)  # one pass answers "damaged?" and "any vectors?"
-        if (undefined := int(per_code[list(UNDEFINED_CODES)].sum())):
-            self.counts["evt3_words_undefined"] += undefined
-        if per_code[VECT_BASE_X : VECT_8 + 1].any():
+        present = int(np.bitwise_or.reduce(np.left_shift(np.uint16(1), code)))  # bit k: code k occurs
+        if present & _UNDEFINED_BITS:
+            self.counts["evt3_words_undefined"] += int(np.isin(code, UNDEFINED_CODES).sum())
+        if present & _VECTOR_BITS:
             x, p, owner = self._expand_vectors(words, code)
-        else:
+        else:  # the common case (the real bags have no vector words): one event per ADDR_X word
             owner = np.flatnonzero(code == ADDR_X)
             event_words = words.take(owner)
             x = event_words & np.uint16(0x7FF)
             p = (event_words >> 11).astype(np.uint8) & np.uint8(1)
-        t_word, y_word = self._word_states(words, code)
-        t, y = t_word.take(owner), y_word.take(owner)
+        t, y = self._states_at(words, code, owner)
         inside = (x < self.width) & (y < self.height)
         if not inside.all():
             self.counts["events_out_of_bounds"] += int(len(inside) - np.count_nonzero(inside))
@@ -126,42 +160,47 @@ class Evt3Decoder:
         return Evt3Events(x.astype(np.uint16, copy=False), y, t, p)
 
     # -- state propagation ------------------------------------------------------------------------
-    def _word_states(self, words: np.ndarray, code: np.ndarray, *, rows: bool = True) -> tuple[np.ndarray, np.ndarray]:
-        """The µs time and the row at every word, by running maxima of (position, value) keys.
+    def _states_at(self, words: np.ndarray, code: np.ndarray, owner: np.ndarray, *,
+                   rows: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """The µs time and the row at the words ``owner`` (indices into ``words``), and the state carried on.
 
-        Each setter word gets the key ``position << 12 | payload``; the running maximum of the keys of
-        one kind is then the latest such setter at every word, its low bits the value — scans and
-        elementwise operations only, which run several times faster than gathers here. The carried
-        state enters as three setter words put in front. A TIME_HIGH more than 10 below the one before it
-        is a rollover (a running count). ``rows=False`` leaves the row state alone (words before the
-        first time, which the row must not take from).
+        Each state is the latest setter word of its kind: the running maximum of the keys
+        ``(position + 1) << 16 | word`` of those words (0 elsewhere; the carried state is the key at
+        position 0) has that word in its low 16 bits at every word. A TIME_HIGH more than 10 below the
+        one before it is a rollover (a running count). ``rows=False`` leaves the row alone (words before
+        the first time, which the row must not take from).
         """
         n = len(words)
-        lead = np.array([(TIME_HIGH << 12) | ((self.high >> 12) & 0xFFF), (TIME_LOW << 12) | self.low,
-                         (ADDR_Y << 12) | self.y], np.uint16)
-        w = np.concatenate([lead, words])
-        c = np.concatenate([lead >> 12, code])
-        keyed = _POSITION_KEYS[: n + 3] | (w & 0xFFF)
-        is_high = c == TIME_HIGH
-        # keyed * mask, not np.where: the same keys, measured 20x cheaper here
-        high12 = np.maximum.accumulate(keyed * is_high) & 0xFFF
-        low12 = np.maximum.accumulate(keyed * (c == TIME_LOW)) & 0xFFF
-        t = ((high12[3:] << 12) | low12[3:]).astype(np.int64)
-        fall = is_high[1:] & (high12[1:] + HIGH_ROLLOVER_MIN_FALL < high12[:-1])
+        keys, latest = self._buffers(n)
+        np.bitwise_or(_POSITION_KEYS[:n], words, out=keys)
+        high_words = _latest_words(keys, code == TIME_HIGH, (TIME_HIGH << 12) | ((self.high >> 12) & 0xFFF), latest)
+        t = (high_words[1:].take(owner) & np.uint16(0xFFF)).astype(np.int64) << 12
+        high_now = high_words.view(np.int16)  # every entry is a TIME_HIGH word: differences fit in int16
+        fall = (high_now[:-1] - high_now[1:]) > HIGH_ROLLOVER_MIN_FALL  # fall[i]: word i is a rollover
         epochs = self.high >> 24
         if fall.any():
             count = np.cumsum(fall, dtype=np.int32)
-            t += (count[2:].astype(np.int64) + epochs) << 24
+            t += (count.take(owner).astype(np.int64) + epochs) << 24
             epochs += int(count[-1])
         elif epochs:
             t += np.int64(epochs) << 24
-        self.high = (epochs << 24) | (int(high12[-1]) << 12)
-        self.low = int(low12[-1])
+        self.high = (epochs << 24) | ((int(high_words[-1]) & 0xFFF) << 12)
+        low_words = _latest_words(keys, code == TIME_LOW, (TIME_LOW << 12) | self.low, latest)
+        t |= low_words[1:].take(owner) & np.uint16(0xFFF)
+        self.low = int(low_words[-1]) & 0xFFF
         if not rows:
             return t, np.empty(0, np.uint16)
-        y = (np.maximum.accumulate(keyed * (c == ADDR_Y)) & 0x7FF).astype(np.uint16)
-        self.y = int(y[-1])
-        return t, y[3:]
+        row_words = _latest_words(keys, code == ADDR_Y, self.y, latest)
+        y = row_words[1:].take(owner) & np.uint16(0x7FF)
+        self.y = int(row_words[-1]) & 0x7FF
+        return t, y
+
+    def _buffers(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Scratch arrays for a piece of ``n`` words, kept across calls (no page faults per piece)."""
+        if len(self._scratch) < n + 1:
+            self._scratch = np.empty(max(n, CACHE_WORDS) + 1, np.uint32)
+            self._scratch_keys = np.empty(max(n, CACHE_WORDS), np.uint32)
+        return self._scratch_keys[:n], self._scratch[: n + 1]
 
     def _first_timed_word(self, code: np.ndarray) -> int:
         """Index of the first word decoded with a known time (0 once the time is known)."""
@@ -205,6 +244,28 @@ class Evt3Decoder:
         kth = np.arange(len(event_owner)) - np.repeat(np.cumsum(n) - n, n)
         x = start[event_owner] + SET_BIT_POSITIONS[mask[event_owner], kth]
         return x, pol[event_owner].astype(np.uint8), owner[event_owner]
+
+
+def _latest_words(keys: np.ndarray, is_setter: np.ndarray, carried: int, out: np.ndarray) -> np.ndarray:
+    """The latest setter word at every word (entry i + 1; entry 0 the carried one), as a uint16 view of ``out``.
+
+    ``keys * mask`` rather than ``np.where``: the same keys, measured 5x cheaper here.
+    """
+    out[0] = carried
+    np.multiply(keys, is_setter, out=out[1:])
+    np.maximum.accumulate(out, out=out)
+    return out.view(np.uint16)[_LOW_HALF::2]  # the low 16 bits: the word itself
+
+
+@functools.cache
+def compiled_kernel() -> ModuleType | None:
+    """:mod:`evprep.sources.evt3_numba` when numba is installed, else None (imported on first use: numba
+    takes seconds to import)."""
+    try:
+        from evprep.sources import evt3_numba
+    except ImportError:
+        return None
+    return evt3_numba
 
 
 def _empty() -> Evt3Events:
