@@ -117,6 +117,11 @@ class Evt3Decoder:
                           self.vector_polarity], np.int64)
         counts = np.zeros(3, np.int64)
         present = int(np.bitwise_or.reduce(np.left_shift(np.uint16(1), words >> 12))) if len(words) else 0
+        if not self.time_valid and not present & _VECTOR_BITS:  # the words up to the first time, then plain
+            start = kernel.first_timed_word(words, state.copy())
+            if 0 < start < len(words):
+                self._decode_compiled(kernel, words[:start])
+                return self._decode_compiled(kernel, words[start:])
         plain = self.time_valid and not present & _VECTOR_BITS
         # plain: ≤ one event per word, + 1: every word writes a slot (untouched pages cost no memory)
         room = len(words) + 1 if plain else kernel.event_capacity(words)
@@ -173,26 +178,27 @@ class Evt3Decoder:
         n = len(words)
         keys, latest = self._buffers(n)
         np.bitwise_or(_POSITION_KEYS[:n], words, out=keys)
-        high_words = _latest_words(keys, code == TIME_HIGH, (TIME_HIGH << 12) | ((self.high >> 12) & 0xFFF), latest)
-        t = (high_words[1:].take(owner) & np.uint16(0xFFF)).astype(np.int64) << 12
-        high_now = high_words.view(np.int16)  # every entry is a TIME_HIGH word: differences fit in int16
+        _latest_words(keys, code == TIME_HIGH, (TIME_HIGH << 12) | ((self.high >> 12) & 0xFFF), latest)
+        high12 = latest[1:].take(owner) & np.uint32(0xFFF)  # contiguous takes: 1.6× cheaper than strided
+        high_now = latest.view(np.uint16)[_LOW_HALF::2].view(np.int16)  # all TIME_HIGH words: fits int16
         fall = (high_now[:-1] - high_now[1:]) > HIGH_ROLLOVER_MIN_FALL  # fall[i]: word i is a rollover
         epochs = self.high >> 24
+        self.high = (int(latest[-1]) & 0xFFF) << 12
+        _latest_words(keys, code == TIME_LOW, (TIME_LOW << 12) | self.low, latest)
+        t = ((high12 << 12) | (latest[1:].take(owner) & np.uint32(0xFFF))).astype(np.int64)
+        self.low = int(latest[-1]) & 0xFFF
         if fall.any():
             count = np.cumsum(fall, dtype=np.int32)
             t += (count.take(owner).astype(np.int64) + epochs) << 24
             epochs += int(count[-1])
         elif epochs:
             t += np.int64(epochs) << 24
-        self.high = (epochs << 24) | ((int(high_words[-1]) & 0xFFF) << 12)
-        low_words = _latest_words(keys, code == TIME_LOW, (TIME_LOW << 12) | self.low, latest)
-        t |= low_words[1:].take(owner) & np.uint16(0xFFF)
-        self.low = int(low_words[-1]) & 0xFFF
+        self.high |= epochs << 24
         if not rows:
             return t, np.empty(0, np.uint16)
-        row_words = _latest_words(keys, code == ADDR_Y, self.y, latest)
-        y = row_words[1:].take(owner) & np.uint16(0x7FF)
-        self.y = int(row_words[-1]) & 0x7FF
+        _latest_words(keys, code == ADDR_Y, self.y, latest)
+        y = (latest[1:].take(owner) & np.uint32(0x7FF)).astype(np.uint16)
+        self.y = int(latest[-1]) & 0x7FF
         return t, y
 
     def _buffers(self, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -246,15 +252,15 @@ class Evt3Decoder:
         return x, pol[event_owner].astype(np.uint8), owner[event_owner]
 
 
-def _latest_words(keys: np.ndarray, is_setter: np.ndarray, carried: int, out: np.ndarray) -> np.ndarray:
-    """The latest setter word at every word (entry i + 1; entry 0 the carried one), as a uint16 view of ``out``.
+def _latest_words(keys: np.ndarray, is_setter: np.ndarray, carried: int, out: np.ndarray) -> None:
+    """Fill ``out`` (uint32) with the key of the latest setter at every word (entry i + 1; entry 0 the
+    carried word): the low 16 bits of each entry are that setter word.
 
     ``keys * mask`` rather than ``np.where``: the same keys, measured 5x cheaper here.
     """
     out[0] = carried
     np.multiply(keys, is_setter, out=out[1:])
     np.maximum.accumulate(out, out=out)
-    return out.view(np.uint16)[_LOW_HALF::2]  # the low 16 bits: the word itself
 
 
 @functools.cache

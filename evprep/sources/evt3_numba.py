@@ -77,7 +77,7 @@ def decode_words(words: np.ndarray, width: int, height: int, state: np.ndarray, 
     TIME_HIGH, a TIME_HIGH more than 10 below the last one is a 2²⁴ µs rollover.
     """
     high, low, row, base_x, polarity = state[HIGH], state[LOW], state[ROW], state[BASE_X], state[POLARITY]
-    start = _first_timed_word(words, state)
+    start = first_timed_word(words, state)
     counts[BEFORE_TIME] += start
     k = 0
     for i in range(len(words)):
@@ -125,7 +125,7 @@ def _next_high(high: int, t12: int) -> int:  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _first_timed_word(words: np.ndarray, state: np.ndarray) -> int:  # pragma: no cover - compiled
+def first_timed_word(words: np.ndarray, state: np.ndarray) -> int:  # pragma: no cover - compiled
     """Index of the first word decoded with a known time (the word after the first TIME_LOW that follows a
     TIME_HIGH); updates the time-valid flags of ``state``."""
     if state[TIME_VALID]:

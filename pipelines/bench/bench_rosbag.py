@@ -3,23 +3,28 @@
 Run: ``.venv/bin/python pipelines/bench/bench_rosbag.py [--repeat 20] [--realdata ../shared/realdata]``
 
 Prints, measured in this run on this machine (one process, one core), CPU seconds (best of 3):
-1. EVT3: the vectorised :class:`~evprep.sources.evt3.Evt3Decoder` (2 MiB batches, as the reader feeds it)
-   on the real test_events_1.bag payloads repeated ``--repeat`` times, and the straightforward per-word
-   loop (:func:`~evprep.sources.evt3.decode_per_word`, the tests' reference) on the payloads once;
+1. EVT3: :class:`~evprep.sources.evt3.Evt3Decoder` (2 MiB batches, as the reader feeds it) on the real
+   test_events_1.bag payloads repeated ``--repeat`` times: its compiled loop (numba, when installed), its
+   numpy path, the decoder of git revision ``--before`` (the numpy version before the compiled loop; skipped
+   without git), and the straightforward per-word loop (:func:`~evprep.sources.evt3.decode_per_word`, the
+   tests' reference) on the payloads once;
 2. libcaer: :func:`~evprep.sources.caer.decode_polarity` (batches of messages) on the real rollover bag's
    payloads repeated, and a per-word loop in the style of the codecs' decoder (one event per iteration,
    wraps checked per event) on the payloads once;
 3. ``convert rosbag`` end to end (bag reading, decoding, GPS, HDF5 writing) on a ROS1 bag written with
    the real EVT3 messages repeated ``--repeat`` times, with the real GPS bag shifted onto it.
-Both decoders of each pair give the same events (asserted).
+The decoders of each format give the same events (asserted).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import subprocess
+import sys
 import tempfile
 import time
+import types
 from collections.abc import Callable
 from pathlib import Path
 
@@ -28,7 +33,7 @@ import numpy as np
 from evprep.convert import convert
 from evprep.sources.caer import TS_OVERFLOW_SHIFT, decode_polarity
 from evprep.sources.eventbag import BATCH_BYTES, RosbagSource, read_event_packets
-from evprep.sources.evt3 import Evt3Decoder, decode_per_word
+from evprep.sources.evt3 import Evt3Decoder, compiled_kernel, decode_per_word
 from evprep.synth.eventbag_writer import Packet, packet_topic, write_bag
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -47,27 +52,59 @@ def cpu_best(fn: Callable[[], int], repeat: int = 3) -> tuple[float, float, int]
     return best
 
 
-def bench_evt3(bag: Path, repeat: int) -> None:
+def decoder_at(rev: str) -> type | None:
+    """``Evt3Decoder`` of ``evprep/sources/evt3.py`` at git revision ``rev``; None without git or that revision."""
+    try:
+        text = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:evprep/sources/evt3.py"], check=True,
+                              capture_output=True, text=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    module = types.ModuleType(f"evt3_at_{rev}")
+    sys.modules[module.__name__] = module  # dataclasses look their module up
+    exec(compile(text, f"{rev}:evprep/sources/evt3.py", "exec"), module.__dict__)
+    return module.Evt3Decoder
+
+
+def bench_evt3(bag: Path, repeat: int, before: str) -> None:
     words = np.concatenate([m.payload for m in read_event_packets(bag)]).view("<u2")
     stream = np.tile(words, repeat)
     batch = BATCH_BYTES // 2
-
-    def vectorised() -> int:
-        decoder = Evt3Decoder(640, 480)
-        return sum(len(decoder.decode(stream[lo : lo + batch]).t) for lo in range(0, len(stream), batch))
-
-    def per_word() -> int:
-        return len(decode_per_word(words, 640, 480))
-
-    fast, fast_wall, n_fast = cpu_best(vectorised)
-    slow, _slow_wall, n_slow = cpu_best(per_word, repeat=1)
     ref = decode_per_word(words, 640, 480)
-    once = Evt3Decoder(640, 480).decode(words)
-    assert np.array_equal(once.t, ref[:, 0]) and np.array_equal(once.x, ref[:, 1]) and np.array_equal(once.y, ref[:, 2])
-    rate_fast, rate_slow = n_fast / fast / 1e6, n_slow / slow / 1e6
-    print(f"EVT3 decode {n_fast:,} events ({len(stream) * 2 / 1e6:.0f} MB, real payloads x{repeat}): vectorised "
-          f"{rate_fast:.1f} M events/s ({fast:.2f} s CPU, {fast_wall:.2f} s wall); per-word loop {n_slow:,} events "
-          f"{rate_slow:.2f} M events/s ({slow:.2f} s CPU) -> {rate_fast / rate_slow:.0f}x")
+
+    def rate_of(make: Callable[[], object]) -> tuple[float, float, float]:
+        """(M events/s per CPU second, CPU s, wall s) of decoding the stream; checks the events once."""
+        once = make().decode(words)  # also the numba import and compile (or cache load), untimed
+        assert np.array_equal(np.stack([once.t, once.x, once.y, once.p], 1).astype(np.int64), ref)
+
+        def run() -> int:
+            decoder = make()
+            return sum(len(decoder.decode(stream[lo : lo + batch]).t) for lo in range(0, len(stream), batch))
+
+        cpu, wall, n = cpu_best(run)
+        assert n == len(ref) * repeat
+        return n / cpu / 1e6, cpu, wall
+
+    c0 = time.perf_counter()
+    has_numba = compiled_kernel() is not None
+    if has_numba:
+        Evt3Decoder(640, 480).decode(words[:64])
+    first = time.perf_counter() - c0
+    paths: dict[str, Callable[[], object]] = {}
+    if has_numba:
+        paths["compiled loop (numba)"] = lambda: Evt3Decoder(640, 480)
+    paths["numpy path"] = lambda: Evt3Decoder(640, 480, use_numba=False)
+    if (old := decoder_at(before)) is not None:
+        paths[f"numpy before ({before})"] = lambda: old(640, 480)
+    slow, _slow_wall, n_slow = cpu_best(lambda: len(decode_per_word(words, 640, 480)), repeat=1)
+    rate_slow = n_slow / slow / 1e6
+    print(f"EVT3 decode {len(ref) * repeat:,} events ({len(stream) * 2 / 1e6:.0f} MB, {len(words) / len(ref):.2f} "
+          f"words per event, real payloads x{repeat}); numba import + compile or cache load {first:.1f} s wall:")
+    for name, make in paths.items():
+        rate, cpu, wall = rate_of(make)
+        ns = cpu / len(stream) * 1e9
+        print(f"  {name}: {rate:.1f} M events/s ({cpu:.2f} s CPU, {wall:.2f} s wall, {ns:.1f} ns "
+              f"per word) -> {rate / rate_slow:.0f}x the per-word loop")
+    print(f"  per-word loop: {n_slow:,} events {rate_slow:.2f} M events/s ({slow:.2f} s CPU)")
 
 
 def caer_per_word(payloads: list[np.ndarray], time_bases: list[int], width: int, height: int) -> int:
@@ -135,11 +172,12 @@ def bench_convert(bag: Path, gps_bag: Path, repeat: int, folder: Path) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=20)
+    parser.add_argument("--before", default="06008bc", help="git revision of the EVT3 baseline (the numpy version)")
     parser.add_argument("--realdata", type=Path,
                         default=Path(os.environ.get("EVPREP_REALDATA", ROOT / ".." / "shared" / "realdata")))
     args = parser.parse_args()
     real = args.realdata
-    bench_evt3(real / "event_camera_py" / "test_events_1.bag", args.repeat)
+    bench_evt3(real / "event_camera_py" / "test_events_1.bag", args.repeat, args.before)
     bench_libcaer(real / "event_camera_codecs" / "test_data_libcaer_rollover", args.repeat)
     with tempfile.TemporaryDirectory(prefix="evprep-bench-rosbag-") as tmp:
         bench_convert(real / "event_camera_py" / "test_events_1.bag", real / "rosbags" / "rl_test1.bag",
