@@ -24,11 +24,14 @@ stream is stateful (current row, time high/low, vector base) and the state runs 
 so the reader feeds whole batches of message payloads back to back. No word before the first TIME_LOW
 that follows a TIME_HIGH is used (no time is known yet), as in the codecs' decoder.
 
-The vectorised decode: every state value at every word is "the value of the latest setter word at or
-before it", i.e. the running maximum (``np.maximum.accumulate``) of ``position << 12 | payload`` keys of
-that kind of setter word; rollovers are a running count of falling TIME_HIGH words; the vector base is
-the last VECT_BASE_X plus the running sum of 12s and 8s since it; and events of vector words are expanded
-by a 4096-entry table of set-bit positions.
+Two decoders give the same events, counts and carried state (tests/evprep/sources/test_evt3.py): with
+numba installed (the optional ``fast`` extra), one compiled loop per batch (:mod:`evprep.sources.evt3_numba`;
+a branchless one for batches without vector words, as the real bags are); otherwise numpy. The numpy
+decode: every state value at every word is "the latest setter word of that kind at or before it", i.e.
+the running maximum (``np.maximum.accumulate``) of ``(position + 1) << 16 | word`` keys of those setter
+words (uint32); rollovers are a running count of falling TIME_HIGH words; the vector base is the last
+VECT_BASE_X plus the running sum of 12s and 8s since it; and events of vector words are expanded by a
+4096-entry table of set-bit positions.
 """
 
 from __future__ import annotations
@@ -105,7 +108,7 @@ class Evt3Decoder:
         """
         words = np.asarray(words, np.uint16)
         if self.use_numba and (kernel := compiled_kernel()) is not None:
-            return self._decode_compiled(kernel, words)
+            return self._decode_compiled(kernel, np.ascontiguousarray(words))  # one compiled array layout
         if len(words) <= CACHE_WORDS:
             return self._decode_piece(words)
         parts = [self._decode_piece(words[lo : lo + CACHE_WORDS]) for lo in range(0, len(words), CACHE_WORDS)]
