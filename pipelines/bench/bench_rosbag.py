@@ -2,7 +2,8 @@
 
 Run: ``.venv/bin/python pipelines/bench/bench_rosbag.py [--repeat 20] [--realdata ../shared/realdata]``
 
-Prints, measured in this run on this machine (one process, one core), CPU seconds (best of 3):
+Prints, measured in this run on this machine (one process, one core), CPU seconds (best of 3; the EVT3
+decoders best of 5, timed in turn):
 1. EVT3: :class:`~evprep.sources.evt3.Evt3Decoder` (2 MiB batches, as the reader feeds it) on the real
    test_events_1.bag payloads repeated ``--repeat`` times: its compiled loop (numba, when installed), its
    numpy path, the decoder of git revision ``--before`` (the numpy version before the compiled loop; skipped
@@ -13,7 +14,8 @@ Prints, measured in this run on this machine (one process, one core), CPU second
    wraps checked per event) on the payloads once;
 3. ``convert rosbag`` end to end (bag reading, decoding, GPS, HDF5 writing) on a ROS1 bag written with
    the real EVT3 messages repeated ``--repeat`` times, with the real GPS bag shifted onto it.
-The decoders of each format give the same events (asserted).
+The decoders of each format give the same events (asserted). ``--parts`` also prints what bounds each
+EVT3 path: the compiled loops alone (no allocation), and the numpy path's stages on 32 k-word pieces.
 """
 
 from __future__ import annotations
@@ -33,10 +35,19 @@ import numpy as np
 from evprep.convert import convert
 from evprep.sources.caer import TS_OVERFLOW_SHIFT, decode_polarity
 from evprep.sources.eventbag import BATCH_BYTES, RosbagSource, read_event_packets
-from evprep.sources.evt3 import Evt3Decoder, compiled_kernel, decode_per_word
+from evprep.sources.evt3 import (
+    _POSITION_KEYS,
+    ADDR_X,
+    CACHE_WORDS,
+    Evt3Decoder,
+    _latest_words,
+    compiled_kernel,
+    decode_per_word,
+)
 from evprep.synth.eventbag_writer import Packet, packet_topic, write_bag
 
 ROOT = Path(__file__).resolve().parents[2]
+ROUNDS = 5  # EVT3 decoders timed in turn, best of each
 GPS_OFFSET_S = 243_720_952  # puts the real 395 s GPS drive of rl_test1.bag 100 s before the EVT3 events
 
 
@@ -71,18 +82,13 @@ def bench_evt3(bag: Path, repeat: int, before: str) -> None:
     batch = BATCH_BYTES // 2
     ref = decode_per_word(words, 640, 480)
 
-    def rate_of(make: Callable[[], object]) -> tuple[float, float, float]:
-        """(M events/s per CPU second, CPU s, wall s) of decoding the stream; checks the events once."""
+    def check(make: Callable[[], object]) -> None:
         once = make().decode(words)  # also the numba import and compile (or cache load), untimed
         assert np.array_equal(np.stack([once.t, once.x, once.y, once.p], 1).astype(np.int64), ref)
 
-        def run() -> int:
-            decoder = make()
-            return sum(len(decoder.decode(stream[lo : lo + batch]).t) for lo in range(0, len(stream), batch))
-
-        cpu, wall, n = cpu_best(run)
-        assert n == len(ref) * repeat
-        return n / cpu / 1e6, cpu, wall
+    def run(make: Callable[[], object]) -> int:
+        decoder = make()
+        return sum(len(decoder.decode(stream[lo : lo + batch]).t) for lo in range(0, len(stream), batch))
 
     c0 = time.perf_counter()
     has_numba = compiled_kernel() is not None
@@ -99,12 +105,61 @@ def bench_evt3(bag: Path, repeat: int, before: str) -> None:
     rate_slow = n_slow / slow / 1e6
     print(f"EVT3 decode {len(ref) * repeat:,} events ({len(stream) * 2 / 1e6:.0f} MB, {len(words) / len(ref):.2f} "
           f"words per event, real payloads x{repeat}); numba import + compile or cache load {first:.1f} s wall:")
-    for name, make in paths.items():
-        rate, cpu, wall = rate_of(make)
-        ns = cpu / len(stream) * 1e9
+    for make in paths.values():
+        check(make)
+    best = {name: (float("inf"), 0.0) for name in paths}
+    for _ in range(ROUNDS):  # round robin: the load of the shared machine drifts alike for every path
+        for name, make in paths.items():
+            cpu, wall, n = cpu_best(lambda make=make: run(make), repeat=1)
+            assert n == len(ref) * repeat
+            best[name] = min(best[name], (cpu, wall))
+    for name, (cpu, wall) in best.items():
+        rate, ns = len(ref) * repeat / cpu / 1e6, cpu / len(stream) * 1e9
         print(f"  {name}: {rate:.1f} M events/s ({cpu:.2f} s CPU, {wall:.2f} s wall, {ns:.1f} ns "
               f"per word) -> {rate / rate_slow:.0f}x the per-word loop")
     print(f"  per-word loop: {n_slow:,} events {rate_slow:.2f} M events/s ({slow:.2f} s CPU)")
+
+
+def bench_evt3_parts(bag: Path, repeat: int) -> None:
+    """What bounds each EVT3 path: the compiled loops alone, and the numpy path's stages on 32 k-word pieces."""
+    words = np.concatenate([m.payload for m in read_event_packets(bag)]).view("<u2")
+    stream = np.tile(words, repeat)
+    batches = [stream[lo : lo + BATCH_BYTES // 2] for lo in range(0, len(stream), BATCH_BYTES // 2)]
+    if (kernel := compiled_kernel()) is not None:
+        room = BATCH_BYTES // 2 + 1  # the real words have no vector words: at most one event per word
+        assert max(kernel.event_capacity(w) for w in batches) < room
+        out = [np.empty(room, np.uint16), np.empty(room, np.uint16), np.empty(room, np.int64), np.empty(room, np.uint8)]
+
+        def loop(decode: Callable[..., int]) -> int:
+            state, counts = np.array([1, 1, 0, 0, 0, 0, 0], np.int64), np.zeros(3, np.int64)
+            return sum(decode(w, 640, 480, state, counts, *out) for w in batches)
+
+        for name, decode in (("branchless loop (no vector words)", kernel.decode_plain),
+                             ("branching loop (any words)", kernel.decode_words)):
+            cpu, _wall, _n = cpu_best(lambda decode=decode: loop(decode))
+            print(f"  compiled {name} alone: {cpu / len(stream) * 1e9:.1f} ns per word")
+    n = CACHE_WORDS
+    pieces = [words[lo : lo + n].copy() for lo in range(0, len(words) - n, n)]
+    keys, latest = np.empty(n, np.uint32), np.empty(n + 1, np.uint32)
+    events = np.flatnonzero((pieces[0] >> 12) == ADDR_X)
+    decoder = Evt3Decoder(640, 480, use_numba=False)
+    stages: dict[str, Callable[[np.ndarray], object]] = {
+        "codes present (or-reduce)": lambda w: np.bitwise_or.reduce(np.left_shift(np.uint16(1), w >> 12)),
+        "ADDR_X indices, x, p": lambda w: (w.take(np.flatnonzero((w >> 12) == ADDR_X)) >> 11).astype(np.uint8),
+        "position keys": lambda w: np.bitwise_or(_POSITION_KEYS[: len(w)], w, out=keys),
+        "one state: mask, keys * mask, running max": lambda w: _latest_words(keys, (w >> 12) == 8, 0x8000, latest),
+        "  the running max alone": lambda w: np.maximum.accumulate(latest, out=latest),
+        "one state gathered at the events": lambda w: latest[1:].take(events) & np.uint32(0xFFF),
+        "whole numpy decode": decoder.decode,
+    }
+    def over_pieces(stage: Callable[[np.ndarray], object]) -> int:
+        for w in pieces:
+            stage(w)
+        return 0
+
+    for name, stage in stages.items():
+        cpu, _wall, _n = cpu_best(lambda stage=stage: over_pieces(stage), repeat=5)
+        print(f"  numpy {name}: {cpu / (len(pieces) * n) * 1e9:.2f} ns per word")
 
 
 def caer_per_word(payloads: list[np.ndarray], time_bases: list[int], width: int, height: int) -> int:
@@ -172,12 +227,15 @@ def bench_convert(bag: Path, gps_bag: Path, repeat: int, folder: Path) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=20)
+    parser.add_argument("--parts", action="store_true", help="also time the EVT3 loops alone and the numpy stages")
     parser.add_argument("--before", default="06008bc", help="git revision of the EVT3 baseline (the numpy version)")
     parser.add_argument("--realdata", type=Path,
                         default=Path(os.environ.get("EVPREP_REALDATA", ROOT / ".." / "shared" / "realdata")))
     args = parser.parse_args()
     real = args.realdata
     bench_evt3(real / "event_camera_py" / "test_events_1.bag", args.repeat, args.before)
+    if args.parts:
+        bench_evt3_parts(real / "event_camera_py" / "test_events_1.bag", args.repeat)
     bench_libcaer(real / "event_camera_codecs" / "test_data_libcaer_rollover", args.repeat)
     with tempfile.TemporaryDirectory(prefix="evprep-bench-rosbag-") as tmp:
         bench_convert(real / "event_camera_py" / "test_events_1.bag", real / "rosbags" / "rl_test1.bag",
