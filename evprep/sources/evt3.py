@@ -115,25 +115,23 @@ class Evt3Decoder:
         return Evt3Events(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("x", "y", "t", "p")))
 
     def _decode_compiled(self, kernel: ModuleType, words: np.ndarray) -> Evt3Events:
-        """The compiled loops: the plain one (no vector words, time known) or the one for any words."""
+        """The compiled loops: the plain one (time known, no vector words: it says where it met one) or the
+        one for any words."""
         state = np.array([self.time_valid, self.seen_high, self.high, self.low, self.y, self.base_x,
                           self.vector_polarity], np.int64)
         counts = np.zeros(3, np.int64)
-        present = int(np.bitwise_or.reduce(np.left_shift(np.uint16(1), words >> 12))) if len(words) else 0
-        if not self.time_valid and not present & _VECTOR_BITS:  # the words up to the first time, then plain
+        if not self.time_valid:  # the words up to the first time (any loop), the rest plain if it can
             start = kernel.first_timed_word(words, state.copy())
             if 0 < start < len(words):
                 self._decode_compiled(kernel, words[:start])
                 return self._decode_compiled(kernel, words[start:])
-        plain = self.time_valid and not present & _VECTOR_BITS
-        # plain: ≤ one event per word, + 1: every word writes a slot (untouched pages cost no memory)
-        room = len(words) + 1 if plain else kernel.event_capacity(words)
-        x, y = np.empty(room, np.uint16), np.empty(room, np.uint16)
-        t, p = np.empty(room, np.int64), np.empty(room, np.uint8)
-        n = (kernel.decode_plain if plain else kernel.decode_words)(words, self.width, self.height, state, counts,
-                                                                    x, y, t, p)
-        if plain and present & _UNDEFINED_BITS:
-            counts[0] = np.count_nonzero(np.isin(words >> 12, UNDEFINED_CODES))
+        n = -1
+        if self.time_valid:  # ≤ one event per word, + 1: every word writes a slot (untouched pages cost nothing)
+            x, y, t, p = _event_arrays(len(words) + 1)
+            n = kernel.decode_plain(words, self.width, self.height, state, counts, x, y, t, p)
+        if n < 0:
+            x, y, t, p = _event_arrays(kernel.event_capacity(words))
+            n = kernel.decode_words(words, self.width, self.height, state, counts, x, y, t, p)
         self.time_valid, self.seen_high = bool(state[0]), bool(state[1])
         self.high, self.low, self.y, self.base_x, self.vector_polarity = (int(v) for v in state[2:])
         for key, value in zip(("evt3_words_undefined", "events_out_of_bounds", "evt3_words_before_time"), counts,
@@ -275,6 +273,10 @@ def compiled_kernel() -> ModuleType | None:
     except ImportError:
         return None
     return evt3_numba
+
+
+def _event_arrays(room: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    return np.empty(room, np.uint16), np.empty(room, np.uint16), np.empty(room, np.int64), np.empty(room, np.uint8)
 
 
 def _empty() -> Evt3Events:

@@ -33,13 +33,15 @@ def event_capacity(words: np.ndarray) -> int:  # pragma: no cover - compiled
 
 
 UNDEFINED_CODES = sum(1 << c for c in (1, 11, 12, 13))  # bit c set: code c is undefined
+VECTOR_CODES = (1 << 3) | (1 << 4) | (1 << 5)
 
 
 @numba.njit(cache=True, nogil=True)
 def decode_plain(words: np.ndarray, width: int, height: int, state: np.ndarray, counts: np.ndarray,
                  x: np.ndarray, y: np.ndarray, t: np.ndarray, p: np.ndarray) -> int:  # pragma: no cover - compiled
     """:func:`decode_words` for words without vector codes (3, 4, 5), as the real bags are, once the time is
-    known; room for ``len(words) + 1`` events. Undefined words are not counted here.
+    known; room for ``len(words) + 1`` events. Returns -1, with ``state`` and ``counts`` untouched, where
+    the words hold a vector code after all.
 
     The state updates are arithmetic on 0/1 flags, not branches: the code sequence is irregular (an
     ADDR_Y, ADDR_X, TIME_LOW, sometimes a TIME_HIGH per event), so branches on it mispredict; measured
@@ -47,7 +49,7 @@ def decode_plain(words: np.ndarray, width: int, height: int, state: np.ndarray, 
     slot, which only an in-bounds ADDR_X keeps (k advances).
     """
     high, low, row = state[HIGH], state[LOW], state[ROW]
-    k = outside = 0
+    k = outside = present = 0
     for i in range(len(words)):
         word = np.int64(words[i])
         code = word >> 12
@@ -62,6 +64,12 @@ def decode_plain(words: np.ndarray, width: int, height: int, state: np.ndarray, 
         keep = (code == 2) & (column < width) & (row < height)
         k += keep
         outside += (code == 2) & ~keep
+        present |= 1 << code
+    if present & VECTOR_CODES:  # not plain after all: nothing is written back, the caller decodes again
+        return -1
+    if present & UNDEFINED_CODES:
+        for word in words:
+            counts[UNDEFINED] += (UNDEFINED_CODES >> (word >> 12)) & 1
     counts[OUT_OF_BOUNDS] += outside
     state[HIGH], state[LOW], state[ROW] = high, low, row
     return k
