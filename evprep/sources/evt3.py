@@ -180,7 +180,7 @@ class Evt3Decoder:
         keys, latest = self._buffers(n)
         np.bitwise_or(_POSITION_KEYS[:n], words, out=keys)
         _latest_words(keys, code == TIME_HIGH, (TIME_HIGH << 12) | ((self.high >> 12) & 0xFFF), latest)
-        high12 = latest[1:].take(owner) & np.uint32(0xFFF)  # contiguous takes: 1.6× cheaper than strided
+        high12 = latest[1:].take(owner) & np.uint32(0xFFF)  # contiguous takes: cheaper than strided ones
         high_now = latest.view(np.uint16)[_LOW_HALF::2].view(np.int16)  # all TIME_HIGH words: fits int16
         fall = (high_now[:-1] - high_now[1:]) > HIGH_ROLLOVER_MIN_FALL  # fall[i]: word i is a rollover
         epochs = self.high >> 24
@@ -257,7 +257,7 @@ def _latest_words(keys: np.ndarray, is_setter: np.ndarray, carried: int, out: np
     """Fill ``out`` (uint32) with the key of the latest setter at every word (entry i + 1; entry 0 the
     carried word): the low 16 bits of each entry are that setter word.
 
-    ``keys * mask`` rather than ``np.where``: the same keys, measured 5x cheaper here.
+    ``keys * mask`` rather than ``np.where``: the same keys, cheaper (bench_rosbag.py --parts times it).
     """
     out[0] = carried
     np.multiply(keys, is_setter, out=out[1:])

@@ -45,8 +45,9 @@ def decode_plain(words: np.ndarray, width: int, height: int, state: np.ndarray, 
 
     The state updates are arithmetic on 0/1 flags, not branches: the code sequence is irregular (an
     ADDR_Y, ADDR_X, TIME_LOW, sometimes a TIME_HIGH per event), so branches on it mispredict; measured
-    here the branchless loop ran about 1.5× faster than the branching one. Every word writes an event
-    slot, which only an in-bounds ADDR_X keeps (k advances).
+    here this loop ran at 0.95× to 1.4× the speed of :func:`decode_words` (``bench_rosbag.py --parts``),
+    and its outputs need no sizing pass. Every word writes an event slot, which only an in-bounds ADDR_X
+    keeps (k advances).
     """
     high, low, row = state[HIGH], state[LOW], state[ROW]
     k = outside = present = 0
