@@ -13,7 +13,7 @@ from tqdm import tqdm
 
 from evprep.codecs import DEFAULT_CODEC
 from evprep.errors import SourceError
-from evprep.events import MonotonicGuard
+from evprep.events import MAX_SPAN_US, EventChunk, MonotonicGuard, TimeOutlierFilter
 from evprep.geo import path_length
 from evprep.recording import RecordingWriter
 from evprep.sources.base import Source
@@ -75,13 +75,15 @@ def convert(
         # (with a margin, since index times are record times rather than event stamps).
         _check_overlap(track.t, span_hint, where, margin_us=HINT_MARGIN_US)
     guard = MonotonicGuard()
+    outliers = TimeOutlierFilter()
     with RecordingWriter(
         output, sensor_size=source.sensor_size, source_format=source.name, source_files=source_files,
         codec=codec, overwrite=overwrite,
     ) as writer:
         bar = tqdm(desc=f"events {output.name}", unit="ev", unit_scale=True, disable=not progress, leave=False)
-        for chunk in source.events():
+        for chunk in outliers.stream(source.events()):
             chunk = guard.apply(chunk)
+            _check_span(writer.time_range, chunk, where)
             writer.add_events(chunk)
             bar.update(len(chunk))
         bar.close()
@@ -109,7 +111,7 @@ def convert(
             fbar.close()
         writer.set_poses(track)
         counts = dict(source.counts())
-        for key, value in guard.counts().items():
+        for key, value in [*outliers.counts().items(), *guard.counts().items()]:
             counts[key] = counts.get(key, 0) + value
         writer.add_counts(counts)
         writer.set_attr("source", source.describe())
@@ -124,6 +126,16 @@ def convert(
     )
 
 
+def _check_span(written: tuple[int, int] | None, chunk: EventChunk, where: Path | None) -> None:
+    """Refuse a clock that jumps by more than a recording can last (the ms index would not fit in memory)."""
+    if written is None or not len(chunk) or int(chunk.t[-1]) - written[0] <= MAX_SPAN_US:
+        return
+    raise SourceError(
+        f"event times jump from {_fmt_range(written[0], written[1])} to {_fmt_range(chunk.t[0], chunk.t[-1])}: "
+        f"more than {MAX_SPAN_US // 3_600_000_000} h after the first event; the clock of the recording is "
+        "damaged beyond what isolated-outlier removal repairs", path=where)
+
+
 def _check_overlap(pose_t: np.ndarray, span: tuple[int, int], where: Path | None, margin_us: int = 0) -> None:
     if pose_t[-1] + margin_us < span[0] or pose_t[0] - margin_us > span[1]:
         raise SourceError(
@@ -133,8 +145,12 @@ def _check_overlap(pose_t: np.ndarray, span: tuple[int, int], where: Path | None
         )
 
 
+def _fmt_time(t: int) -> str:
+    try:
+        return dt.datetime.fromtimestamp(int(t) / 1e6, tz=dt.UTC).strftime("%Y-%m-%d %H:%M:%S.%f")[:-3]
+    except (OverflowError, OSError, ValueError):  # beyond what a calendar date can show
+        return f"t = {int(t)} µs"
+
+
 def _fmt_range(t0: int, t1: int) -> str:
-    fmt = "%Y-%m-%d %H:%M:%S.%f"
-    a = dt.datetime.fromtimestamp(int(t0) / 1e6, tz=dt.UTC).strftime(fmt)[:-3]
-    b = dt.datetime.fromtimestamp(int(t1) / 1e6, tz=dt.UTC).strftime(fmt)[:-3]
-    return f"{a} to {b} UTC"
+    return f"{_fmt_time(t0)} to {_fmt_time(t1)} UTC"

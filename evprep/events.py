@@ -8,7 +8,9 @@ An :class:`EventChunk` holds four parallel arrays (structure of arrays, the DSEC
 
 Sources yield chunks in non-decreasing time order and of bounded size, so memory stays bounded whatever
 the recording size. :class:`MonotonicGuard` enforces the order for sources whose raw data can go back in
-time and counts what it repaired.
+time and counts what it repaired; :class:`TimeOutlierFilter` runs before it and removes isolated events
+stamped far from their neighbours (a corrupt timestamp), so that one bad stamp cannot make the guard
+drop everything up to it.
 """
 
 from __future__ import annotations
@@ -112,6 +114,158 @@ def rechunk(chunks: Iterable[EventChunk], size: int) -> Iterator[EventChunk]:
         yield EventChunk.concatenate(pending)
 
 
+#: A step between consecutive events (in arrival order) larger than this starts a suspect run [ours]: the
+#: DAVIS drivers publish a message or packet at least every ~30 ms, so real streams step by far less.
+OUTLIER_JUMP_US = 1_000_000
+#: A suspect run at the very start or end of a stream (nothing on one side to compare with) is an outlier
+#: only when it is this far from the rest [ours]; a real quiet scene may pause for a few seconds.
+OUTLIER_EDGE_JUMP_US = 60_000_000
+#: The longest run of events that can be rejected as one outlier [ours] (a whole damaged message fits).
+OUTLIER_MAX_RUN = 1 << 16
+#: At the edges nothing confirms the rest of the stream, so only a few events may be rejected there [ours].
+OUTLIER_EDGE_MAX_RUN = 64
+#: The longest span a recording may cover [ours]: its millisecond index holds one entry per ms, so a
+#: clock that jumped by years would ask for terabytes. 48 h is ten times the longest driving recording.
+MAX_SPAN_US = 48 * 3600 * 1_000_000
+
+
+@dataclass
+class TimeOutlierFilter:
+    """Removes isolated time outliers from a stream of chunks in arrival order, counting them.
+
+    A run of events that leaves the stream by more than ``jump_us`` (from the last accepted event) and
+    comes back within ``max_run`` events is an outlier: it is dropped and counted in
+    ``events_time_outlier_ahead`` or ``_behind``. A jump that does not come back (a clock reset, a real
+    pause) is kept and left to :class:`MonotonicGuard`. At the edges of the stream, where there is no
+    other side, a run of at most ``edge_max_run`` events is an outlier only when it is ``edge_jump_us`` away.
+
+    Deciding needs up to ``max_run`` events of look-ahead: the tail of a chunk that is still undecided is
+    held back and passed on with the next chunk (call :meth:`finish` at the end of the stream). ``apply``
+    takes an optional ``groups`` array (e.g. a message index per event) that is filtered alongside.
+    """
+
+    jump_us: int = OUTLIER_JUMP_US
+    edge_jump_us: int = OUTLIER_EDGE_JUMP_US
+    max_run: int = OUTLIER_MAX_RUN
+    edge_max_run: int = OUTLIER_EDGE_MAX_RUN
+    events_time_outlier_ahead: int = 0
+    events_time_outlier_behind: int = 0
+    _ref: int | None = None
+    _held: EventChunk | None = None
+    _held_groups: np.ndarray | None = None
+
+    def apply(self, chunk: EventChunk, groups: np.ndarray | None = None,
+              final: bool = False) -> tuple[EventChunk, np.ndarray | None]:
+        """The decided events of ``held + chunk`` (and their groups); the undecided tail is held back."""
+        if self._held is not None:
+            chunk = EventChunk.concatenate([self._held, chunk])
+            if groups is not None and self._held_groups is not None:
+                groups = np.concatenate([self._held_groups, groups])
+            self._held, self._held_groups = None, None
+        if not len(chunk):
+            return chunk, groups
+        keep, decided = self._decide(chunk.t, final)
+        if decided < len(chunk):
+            self._held = chunk[decided:]
+            self._held_groups = None if groups is None else groups[decided:]
+            chunk, groups = chunk[:decided], None if groups is None else groups[:decided]
+        if keep is not None:
+            keep = keep[:decided]
+            chunk, groups = chunk[keep], None if groups is None else groups[keep]
+        if len(chunk):
+            self._ref = int(chunk.t[-1])
+        return chunk, groups
+
+    def finish(self, groups: bool = False) -> tuple[EventChunk, np.ndarray | None]:
+        """Decide and pass on what is held back (the end of the stream)."""
+        empty_groups = np.empty(0, np.int64) if groups else None
+        return self.apply(EventChunk.empty(), empty_groups, final=True)
+
+    def stream(self, chunks: Iterable[EventChunk]) -> Iterator[EventChunk]:
+        for chunk in chunks:
+            out, _ = self.apply(chunk)
+            if len(out):
+                yield out
+        out, _ = self.finish()
+        if len(out):
+            yield out
+
+    def _decide(self, t: np.ndarray, final: bool) -> tuple[np.ndarray | None, int]:
+        """(keep mask or None for all, number of leading events decided)."""
+        n = len(t)
+        jumps = np.flatnonzero(np.abs(np.diff(t)) > self.jump_us) + 1
+        ref = self._ref
+        if ref is not None and abs(int(t[0]) - ref) > self.jump_us:
+            jumps = np.concatenate([[0], jumps])
+        if ref is None:
+            return self._decide_start(t, jumps, final)
+        if not len(jumps):
+            return None, n
+        keep = np.ones(n, bool)
+        return keep, self._scan(t, jumps.tolist(), keep, ref, 0, final)
+
+    def _decide_start(self, t: np.ndarray, jumps: np.ndarray, final: bool) -> tuple[np.ndarray | None, int]:
+        # No accepted event yet: a short first run followed by a far jump is an outlier run.
+        n = len(t)
+        keep = np.ones(n, bool)
+        start = 0
+        cands = jumps.tolist()
+        while cands:
+            nxt = cands[0]
+            ref = int(t[nxt - 1])
+            window = t[nxt : nxt + self.max_run + 1]
+            if nxt - start > self.edge_max_run or (np.abs(window - ref) <= self.jump_us).any():
+                break  # the first run is long, or the stream comes back to it: the jump is the suspect
+            if nxt + self.max_run + 1 > n and not final:
+                return keep, start  # cannot tell yet which side is the outlier
+            after = (cands[1] if len(cands) > 1 else n) - nxt
+            if abs(int(t[nxt]) - ref) <= self.edge_jump_us or after < nxt - start:
+                break  # near enough, or the run after the jump is the smaller one: that is the suspect
+            self._count(keep, start, nxt, int(t[start]) > int(t[nxt]))
+            start = nxt
+            cands.pop(0)
+        if cands:
+            return keep, self._scan(t, cands, keep, int(t[cands[0] - 1]), cands[0], final)
+        if not final and n - start <= self.edge_max_run:
+            return keep, start  # too few events to tell yet
+        return keep, n
+
+    def _scan(self, t: np.ndarray, cands: list[int], keep: np.ndarray, ref: int, begin: int, final: bool) -> int:
+        n = len(t)
+        skip_until = begin
+        for lo in cands:
+            if lo < skip_until:
+                continue
+            if lo > 0 and keep[lo - 1]:
+                ref = int(t[lo - 1])
+            if abs(int(t[lo]) - ref) <= self.jump_us:
+                continue
+            window = t[lo : lo + self.max_run + 1]
+            back = np.flatnonzero(np.abs(window - ref) <= self.jump_us)
+            if len(back):
+                self._count(keep, lo, lo + int(back[0]), int(t[lo]) > ref)
+                skip_until = lo + int(back[0])
+                continue
+            if lo + self.max_run + 1 > n:
+                if not final:
+                    return lo  # the run may still come back in the next chunk
+                if n - lo <= self.edge_max_run and abs(int(t[lo]) - ref) > self.edge_jump_us:
+                    self._count(keep, lo, n, int(t[lo]) > ref)
+                    return n
+        return n
+
+    def _count(self, keep: np.ndarray, lo: int, hi: int, ahead: bool) -> None:
+        keep[lo:hi] = False
+        if ahead:
+            self.events_time_outlier_ahead += hi - lo
+        else:
+            self.events_time_outlier_behind += hi - lo
+
+    def counts(self) -> dict[str, int]:
+        return {"events_time_outlier_ahead": self.events_time_outlier_ahead,
+                "events_time_outlier_behind": self.events_time_outlier_behind}
+
+
 @dataclass
 class MonotonicGuard:
     """Makes a stream of chunks non-decreasing in time, counting every repair.
@@ -168,7 +322,8 @@ def ms_to_idx(t_rel: np.ndarray) -> np.ndarray:
 class MsIndexBuilder:
     """Builds :func:`ms_to_idx` incrementally over a chunked stream of relative times."""
 
-    def __init__(self) -> None:
+    def __init__(self, max_span_us: int = MAX_SPAN_US) -> None:
+        self.max_span_us = max_span_us
         self._parts: list[np.ndarray] = []
         self._next_ms = 0
         self._count = 0
@@ -178,6 +333,9 @@ class MsIndexBuilder:
         if len(t_rel) == 0:
             return
         last = int(t_rel[-1])
+        if last > self.max_span_us or int(t_rel[0]) < 0:
+            # One entry per millisecond: bound the index by a real recording's span, never by a bad clock.
+            raise ValueError(f"relative time {last} µs is outside 0..{self.max_span_us} µs")
         # Millisecond boundaries up to the last time seen are decided by this chunk: the first event
         # at or after such a boundary is here, or at the very end of what came before.
         upto = last // 1000

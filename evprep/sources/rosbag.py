@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from evprep.errors import FormatError, SourceError
-from evprep.events import EventChunk, MonotonicGuard
+from evprep.events import EventChunk, MonotonicGuard, TimeOutlierFilter
 from evprep.sources.rosmsgs import EVENT_ARRAY, EVENT_ARRAY_MD5, ros1_name, typestore
 
 #: One packed dvs_msgs/Event: u16 x, u16 y, u32 ts.secs, u32 ts.nsecs, u8 polarity.
@@ -133,7 +133,8 @@ class EventArrayStream:
     """Streams the events of one ``dvs_msgs/EventArray`` topic in bounded chunks, counting damage.
 
     Damaged messages (byte count disagreeing with the declared event count) are skipped and counted;
-    events outside the sensor are dropped and counted. Time order is enforced per message with
+    events outside the sensor are dropped and counted; isolated events stamped far from their neighbours
+    are removed by :class:`~evprep.events.TimeOutlierFilter` before ordering. Time order is enforced per message with
     :class:`~evprep.events.MonotonicGuard` (a message's own events are sorted; events older than the
     newest event already emitted are dropped), checked on whole batches so the common, ordered case
     costs one pass.
@@ -149,6 +150,7 @@ class EventArrayStream:
         self.messages_damaged = 0
         self.events_out_of_bounds = 0
         self.guard = MonotonicGuard()
+        self.outliers = TimeOutlierFilter()
 
     def __iter__(self) -> Iterator[EventChunk]:
         return self.chunks()
@@ -156,6 +158,7 @@ class EventArrayStream:
     def chunks(self, chunk: int = 1_000_000) -> Iterator[EventChunk]:
         pending: list[np.ndarray] = []
         pending_n = 0
+        first_message = 0
         for _conn, _t_ns, raw in self.reader.messages(connections=self.conns):
             self.messages += 1
             try:
@@ -167,13 +170,22 @@ class EventArrayStream:
                 pending.append(packed)
                 pending_n += len(packed)
             if pending_n >= chunk:
-                yield self._flush(pending)
+                yield self._flush(pending, first_message)
+                first_message += len(pending)
                 pending, pending_n = [], 0
-        if pending:
-            yield self._flush(pending)
+        out = self._flush(pending, first_message, final=True)
+        if len(out):
+            yield out
 
-    def _flush(self, pending: list[np.ndarray]) -> EventChunk:
-        out = self._ordered(packed_to_chunk(pending), [len(m) for m in pending])
+    def _flush(self, pending: list[np.ndarray], first_message: int, final: bool = False) -> EventChunk:
+        sizes = [len(m) for m in pending]
+        raw = packed_to_chunk(pending) if pending else EventChunk.empty()
+        # Message numbers travel with the events through the outlier filter (it may hold a tail back).
+        ids = np.repeat(np.arange(first_message, first_message + len(sizes), dtype=np.int64), sizes)
+        raw, ids = self.outliers.apply(raw, ids, final=final)
+        assert ids is not None
+        cuts = np.flatnonzero(np.diff(ids)) + 1
+        out = self._ordered(raw, np.diff([0, *cuts.tolist(), len(ids)]).tolist() if len(ids) else [])
         width, height = self.sensor_size
         if out.x.max(initial=0) < width and out.y.max(initial=0) < height:
             return out
@@ -203,6 +215,7 @@ class EventArrayStream:
         return {
             "event_messages_damaged": self.messages_damaged,
             "events_out_of_bounds": self.events_out_of_bounds,
+            **self.outliers.counts(),
             **self.guard.counts(),
         }
 
