@@ -95,6 +95,57 @@ class EventChunk:
         return bool(len(self.t) < 2 or np.all(self.t[1:] >= self.t[:-1]))
 
 
+#: Times beyond this many µs from the epoch cannot be shifted or differenced in int64 safely.
+T_LIMIT_US = 1 << 62
+
+
+def checked_chunk(
+    x: np.ndarray, y: np.ndarray, t: np.ndarray, p: np.ndarray, sensor_size: tuple[int, int],
+    counts: dict[str, int], *, t_scale: float = 1.0, t_add: int = 0,
+) -> EventChunk:
+    """Arrays of any numeric dtype → an :class:`EventChunk`, checking every value before it is cast.
+
+    Float inputs are never cast blindly (a NaN becomes INT64_MIN, a −1 wraps to 65535 in uint16): events
+    with a non-finite, negative or out-of-sensor coordinate are skipped and counted in
+    ``events_out_of_bounds``, a non-finite or out-of-range time (``t·t_scale + t_add``, µs) in
+    ``events_time_invalid``, a non-finite polarity in ``events_polarity_invalid``. ``p > 0`` is ON.
+    """
+    width, height = sensor_size
+    x, y, t, p = np.asarray(x), np.asarray(y), np.asarray(t), np.asarray(p)
+    with np.errstate(invalid="ignore"):
+        inside = (x >= 0) & (x < width) & (y >= 0) & (y < height)  # False for NaN
+        if t.dtype.kind == "f":
+            t_us = t * t_scale if t_scale != 1.0 else t
+            t_ok = np.isfinite(t_us) & (np.abs(t_us) < T_LIMIT_US)
+        elif t.dtype.kind == "u":
+            t_ok = t < np.uint64(T_LIMIT_US)
+        elif t.dtype.kind in "ib":
+            t_ok = np.abs(t.astype(np.int64, copy=False)) < T_LIMIT_US if t.dtype.itemsize == 8 else None
+        else:
+            raise ValueError(f"event times have dtype {t.dtype}, expected numbers")
+        p_ok = np.isfinite(p) if p.dtype.kind == "f" else None
+    keep = inside
+    for key, ok in (("events_out_of_bounds", inside), ("events_time_invalid", t_ok),
+                    ("events_polarity_invalid", p_ok)):
+        if ok is None:
+            continue
+        bad = int(np.count_nonzero(~ok & keep)) if ok is not inside else int(np.count_nonzero(~ok))
+        if bad:
+            counts[key] = counts.get(key, 0) + bad
+            keep = keep & ok
+    if not keep.all():
+        x, y, t, p = x[keep], y[keep], t[keep], p[keep]
+    if t.dtype.kind == "f":
+        t_int = np.rint(t * t_scale if t_scale != 1.0 else t).astype(np.int64)
+    else:
+        t_int = t.astype(np.int64, copy=False)
+        if t_scale != 1.0:
+            t_int = t_int * int(t_scale)
+    if t_add:
+        t_int = t_int + np.int64(t_add)
+    return EventChunk.from_arrays(x, y, t_int, p > 0)
+
+
 def rechunk(chunks: Iterable[EventChunk], size: int) -> Iterator[EventChunk]:
     """Regroup a stream of chunks into chunks of exactly ``size`` events (the last may be shorter)."""
     if size <= 0:

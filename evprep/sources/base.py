@@ -70,6 +70,17 @@ def sniff_format(path: Path, kinds: Sequence[str], description: str, extensions:
     raise FormatError(f"not {description} (starts with {head[:8]!r})", path=path)
 
 
+def not_utf8_error(path: Path, what: str) -> FormatError:
+    """The one-line error for a text file that is not UTF-8, with the line and byte of the first bad byte."""
+    data = path.read_bytes()
+    try:
+        data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = data.count(b"\n", 0, err.start) + 1
+        return FormatError(f"line {line} (byte {err.start}): not UTF-8 text ({what} expected)", path=path)
+    return FormatError(f"not UTF-8 text ({what} expected)", path=path)
+
+
 def open_h5(path: Path, expected: str = "an HDF5 file") -> h5py.File:
     """Open an HDF5 file read-only with one-line errors for missing, folder and unreadable paths."""
     if not path.exists():

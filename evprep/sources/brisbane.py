@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from evprep.errors import FormatError, SourceError
-from evprep.events import EventChunk
+from evprep.events import EventChunk, checked_chunk
 from evprep.geo import PoseTrack, sort_unique_times, track_from_wgs84
 from evprep.sources.base import Frame, sniff_format
 from evprep.sources.rosbag import (
@@ -230,8 +230,8 @@ class BrisbaneSource:
         return self._parquet_chunks(chunk)
 
     def _parquet_chunks(self, chunk: int) -> Iterator[EventChunk]:
-        width, height = SENSOR_SIZE
-        nulls = outside = 0
+        nulls = 0
+        checks: dict[str, int] = {"events_out_of_bounds": 0}
         for batch in self._parquet.iter_batches(batch_size=chunk, columns=list(PARQUET_COLUMNS)):
             cols = [batch.column(i) for i in range(4)]
             if any(c.null_count for c in cols):
@@ -244,15 +244,9 @@ class BrisbaneSource:
                 nulls += before - len(batch)
                 cols = [batch.column(i) for i in range(4)]
             t, x, y, p = (c.to_numpy(zero_copy_only=False) for c in cols)
-            if t.dtype.kind == "f":
-                t = np.rint(t)
-            inside = (x >= 0) & (x < width) & (y >= 0) & (y < height)
-            if not inside.all():
-                outside += int((~inside).sum())
-                t, x, y, p = t[inside], x[inside], y[inside], p[inside]
-            yield EventChunk.from_arrays(x, y, t, np.asarray(p) > 0)
+            yield checked_chunk(x, y, t, p, SENSOR_SIZE, checks)
         self._counts["events_null"] = nulls
-        self._counts["events_out_of_bounds"] = outside
+        self._counts.update(checks)
 
     def event_time_range(self) -> tuple[int, int]:
         """First and last event time (µs), from parquet statistics or the bag's index, without a decode."""

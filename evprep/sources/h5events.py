@@ -25,9 +25,9 @@ import hdf5plugin  # noqa: F401 - registers the Blosc/Zstd filters DSEC files us
 import numpy as np
 
 from evprep.errors import FormatError, SourceError
-from evprep.events import EventChunk
+from evprep.events import EventChunk, checked_chunk
 from evprep.geo import PoseTrack, sort_unique_times, track_from_local, track_from_wgs84
-from evprep.sources.base import Frame, open_h5
+from evprep.sources.base import Frame, not_utf8_error, open_h5
 
 DSEC_SENSOR_SIZE = (640, 480)
 V2E_SENSOR_SIZE = (346, 260)
@@ -73,47 +73,65 @@ def detect_layout(h5: h5py.File, path: Path) -> str:
     )
 
 
-def read_pose_csv(path: Path) -> PoseTrack:
+def read_pose_csv(path: Path, counts: dict[str, int] | None = None) -> PoseTrack:
     """Positions from ``timestamp_us,latitude,longitude[,altitude]`` or ``timestamp_us,easting,northing``.
 
     Latitude/longitude are projected to UTM (zone of the median fix); easting/northing are taken as a
-    local metric frame (``crs = local``). Extra columns are ignored; a bad value is an error naming its line.
+    local metric frame (``crs = local``). Extra columns are ignored; a value that is not a number is an
+    error naming its line; a row with a NaN/inf coordinate or a latitude/longitude outside the globe is
+    skipped and counted in ``counts["poses_invalid"]``.
     """
     if not path.exists():
         raise SourceError("no such file", path=path)
-    with path.open(newline="") as fh:
-        reader = csv.reader(fh)
-        header = [h.strip().lower() for h in next(reader, [])]
-        cols = next((c for c in POSE_COLUMNS if all(name in header for name in c)), None)
-        if cols is None:
-            raise FormatError(
-                f"pose CSV header is {','.join(header) or 'empty'}; expected timestamp_us,latitude,longitude "
-                "or timestamp_us,easting,northing",
-                path=path,
-            )
-        idx = [header.index(c) for c in cols]
-        alt_idx = header.index("altitude") if "altitude" in header else None
-        t, a, b, alt = [], [], [], []
-        for lineno, row in enumerate(reader, start=2):
-            if not row or all(not cell.strip() for cell in row):
-                continue
-            try:
-                t.append(int(row[idx[0]]))
-                a.append(float(row[idx[1]]))
-                b.append(float(row[idx[2]]))
-                alt.append(float(row[alt_idx]) if alt_idx is not None and row[alt_idx].strip() else np.nan)
-            except (ValueError, IndexError) as err:
-                raise FormatError(f"line {lineno}: expected {', '.join(cols)} as numbers, got {row!r}",
-                                  path=path) from err
-    if len(t) < 2:
-        raise SourceError(f"only {len(t)} pose rows; at least two are needed", path=path)
-    t_a = np.array(t, np.int64)
+    if path.is_dir():
+        raise SourceError("is a folder, expected a CSV file", path=path)
+    try:
+        with path.open(newline="", encoding="utf-8") as fh:
+            cols, rows = _pose_rows(path, csv.reader(fh))
+    except UnicodeDecodeError:
+        raise not_utf8_error(path, "a pose CSV") from None
+    t_a, a, b, alt = (np.array(v, dtype) for v, dtype in zip(rows, (np.int64, float, float, float), strict=True))
+    ok = np.isfinite(a) & np.isfinite(b)
     if cols[1] == "latitude":
-        track = track_from_wgs84(t_a, np.array(a), np.array(b), np.array(alt))
-    else:
-        track = track_from_local(t_a, np.array(a), np.array(b), np.array(alt))
+        ok &= (np.abs(a) <= 90) & (np.abs(b) <= 180)
+    if counts is not None:
+        counts["poses_invalid"] = counts.get("poses_invalid", 0) + int((~ok).sum())
+    if ok.sum() < 2:
+        what = f"{len(ok)} pose rows" if ok.all() else f"{int(ok.sum())} valid pose rows of {len(ok)}"
+        raise SourceError(f"only {what}; at least two are needed", path=path)
+    t_a, a, b, alt = t_a[ok], a[ok], b[ok], alt[ok]
+    track = track_from_wgs84(t_a, a, b, alt) if cols[1] == "latitude" else track_from_local(t_a, a, b, alt)
     track, _dup = sort_unique_times(track)
     return track
+
+
+def _pose_rows(path: Path, reader: Any) -> tuple[tuple[str, ...], list[list[Any]]]:
+    header = [h.strip().lower() for h in next(reader, [])]
+    cols = next((c for c in POSE_COLUMNS if all(name in header for name in c)), None)
+    if cols is None:
+        raise FormatError(
+            f"pose CSV header is {','.join(header) or 'empty'}; expected timestamp_us,latitude,longitude "
+            "or timestamp_us,easting,northing",
+            path=path,
+        )
+    idx = [header.index(c) for c in cols]
+    alt_idx = header.index("altitude") if "altitude" in header else None
+    t, a, b, alt = [], [], [], []
+    for lineno, row in enumerate(reader, start=2):
+        if not row or all(not cell.strip() for cell in row):
+            continue
+        try:
+            stamp = int(row[idx[0]])
+            if abs(stamp) >= 1 << 62:
+                raise ValueError("timestamp out of range")
+            t.append(stamp)
+            a.append(float(row[idx[1]]))
+            b.append(float(row[idx[2]]))
+            alt.append(float(row[alt_idx]) if alt_idx is not None and row[alt_idx].strip() else np.nan)
+        except (ValueError, IndexError) as err:
+            raise FormatError(f"line {lineno}: expected {', '.join(cols)} as numbers, got {row!r}",
+                              path=path) from err
+    return tuple(cols), [t, a, b, alt]
 
 
 class H5EventsSource:
@@ -162,8 +180,6 @@ class H5EventsSource:
 
     # -- events -------------------------------------------------------------------------------------
     def events(self, chunk: int = 1_000_000) -> Iterator[EventChunk]:
-        width, height = self.sensor_size
-        outside = 0
         if self.layout == "dsec":
             grp = self._h5["events"]
             n = grp["t"].shape[0]
@@ -182,21 +198,16 @@ class H5EventsSource:
                 block = ds[lo:hi]
                 return block[:, 1], block[:, 2], block[:, 0], block[:, 3]
 
+        checks: dict[str, int] = {"events_out_of_bounds": 0}
         for lo in range(0, n, chunk):
             x, y, t, p = read(lo, min(lo + chunk, n))
-            inside = (x < width) & (y < height)
-            if x.dtype.kind == "i":
-                inside &= (x >= 0) & (y >= 0)
-            if not inside.all():
-                outside += int((~inside).sum())
-                x, y, t, p = x[inside], y[inside], t[inside], p[inside]
-            yield EventChunk.from_arrays(x, y, t.astype(np.int64) + self.time_offset_us, p > 0)
-        self._counts["events_out_of_bounds"] = outside
+            yield checked_chunk(x, y, t, p, self.sensor_size, checks, t_add=self.time_offset_us)
+        self._counts.update(checks)
 
     # -- poses and frames ---------------------------------------------------------------------------
     def poses(self) -> PoseTrack:
         if self.poses_csv is not None:
-            return read_pose_csv(self.poses_csv)
+            return read_pose_csv(self.poses_csv, self._counts)
         if "poses" in self._h5 and all(k in self._h5["poses"] for k in ("t", "easting", "northing")):
             grp = self._h5["poses"]
             crs = str(self._h5.attrs.get("crs", "local"))

@@ -20,7 +20,7 @@ import h5py
 import numpy as np
 
 from evprep.errors import FormatError, SourceError
-from evprep.events import EventChunk
+from evprep.events import EventChunk, checked_chunk
 from evprep.geo import PoseTrack, sort_unique_times, track_from_local, track_from_wgs84
 from evprep.sources.base import Frame, open_h5, sniff_format
 from evprep.sources.rosbag import (
@@ -222,17 +222,12 @@ class MvsecHdf5Source:
 
     def events(self, chunk: int = 1_000_000) -> Iterator[EventChunk]:
         ds = self._h5[self._events_key]
-        width, height = SENSOR_SIZE
-        bad = 0
+        checks: dict[str, int] = {"events_out_of_bounds": 0}
         for lo in range(0, ds.shape[0], chunk):
             block = ds[lo : lo + chunk]
-            x, y, t_s, p = block[:, 0], block[:, 1], block[:, 2], block[:, 3]
-            ok = (x >= 0) & (x < width) & (y >= 0) & (y < height) & np.isfinite(t_s)
-            if not ok.all():
-                bad += int((~ok).sum())
-                x, y, t_s, p = x[ok], y[ok], t_s[ok], p[ok]
-            yield EventChunk.from_arrays(x, y, np.rint(t_s * 1e6), p > 0)
-        self._counts["events_out_of_bounds"] = bad
+            yield checked_chunk(block[:, 0], block[:, 1], block[:, 2], block[:, 3], SENSOR_SIZE, checks,
+                                t_scale=1e6)
+        self._counts.update(checks)
 
     def poses(self) -> PoseTrack:
         if self.gt_path is None:

@@ -247,6 +247,10 @@ def load_toml(path: str | os.PathLike[str]) -> dict[str, Any]:
         raise ConfigError("no such file", path=path) from None
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"not valid TOML: {err}", path=path) from None
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"byte {err.start}: not UTF-8 text (TOML must be UTF-8)", path=path) from None
+    except IsADirectoryError:
+        raise ConfigError("is a folder, expected a TOML file", path=path) from None
     if "split" in data:
         if not isinstance(data["split"], dict):
             raise ConfigError("'split' must be a table", path=path)
