@@ -4,11 +4,23 @@ A writer works on ``<name>.partial`` beside the final path; :meth:`PartialFileWr
 renames it into place (``os.replace``, atomic on one file system). Leaving a ``with`` block without
 publishing — an exception, Ctrl-C — closes and deletes the partial file, so an interrupted run never leaves
 anything that looks complete, and a rerun starts clean.
+
+Directories (a shard directory, an export) are built in a private sibling ``.<name>.partial-<pid>`` under an
+exclusive lock on ``.<name>.lock`` and swapped into place at the end (:func:`atomic_directory`): a failing
+``--overwrite`` run leaves the previous result as it was, and a second writer of the same output is refused.
+
+Disk space is checked before each large write (:func:`ensure_free_space`): HDF5 reports a full disk only
+when it evicts its cache, sometimes not at all before it crashes, so evprep refuses the write first.
 """
 
 from __future__ import annotations
 
+import errno
+import fcntl
 import os
+import shutil
+import signal
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -16,6 +28,101 @@ from types import TracebackType
 from typing import Self
 
 from evprep.errors import EvprepError
+
+#: Free space kept in reserve beyond a write's own size (HDF5 metadata, the manifest, the rename).
+FREE_SPACE_MARGIN = 1 << 20
+PARTIAL_DIR_MARK = ".partial-"
+
+#: Final outputs published by this process (for the CLI's message after an interrupt), and the outputs
+#: being written now (innermost last; it names the file in a "no space left" error raised by the OS).
+published: list[Path] = []
+writing: list[Path] = []
+#: Set by the CLI's SIGINT handler: an interrupt that some library swallowed still stops the publish.
+interrupted = threading.Event()
+
+
+def _inside_partial_dir(path: Path) -> bool:
+    return any(PARTIAL_DIR_MARK in part for part in path.parts)
+
+
+def _note_published(path: Path) -> None:
+    if not _inside_partial_dir(path):
+        published.append(path)
+
+
+def check_interrupted() -> None:
+    """Raise KeyboardInterrupt if an interrupt arrived since the command started, even one swallowed."""
+    if interrupted.is_set():
+        raise KeyboardInterrupt
+
+
+@contextmanager
+def interrupts_deferred() -> Iterator[None]:
+    """Hold SIGINT/SIGTERM back during a publish (two renames) so that it is never torn in half."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    blocked = {signal.SIGINT, signal.SIGTERM}
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, blocked)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def ensure_free_space(path: Path, nbytes: int, *, name: Path | None = None) -> None:
+    """Refuse a write of up to ``nbytes`` into ``path``'s file system when it would not fit."""
+    try:
+        st = os.statvfs(path if path.is_dir() else path.parent)
+    except OSError:
+        return  # cannot tell: let the write itself report
+    free = st.f_bavail * st.f_frsize
+    if free < nbytes + FREE_SPACE_MARGIN:
+        raise EvprepError(
+            f"no space left on device ({free / 1e6:.1f} MB free, the next write needs up to "
+            f"{(nbytes + FREE_SPACE_MARGIN) / 1e6:.1f} MB)", path=name or output_name(path))
+
+
+def output_name(path: Path) -> Path:
+    """The final name of an output being written (a path inside a partial directory maps to its output)."""
+    return writing[0] if writing else path
+
+
+def refuse_output_over_input(output: Path, inputs: list[Path]) -> None:
+    """An output that is one of the inputs (the same path, a symlink or a hard link to it, or a folder
+    holding it) would destroy what it is made from: refuse it before any work."""
+    output = Path(output)
+    if not output.exists():
+        return
+    for source in inputs:
+        source = Path(source)
+        if not source.exists():
+            continue
+        try:
+            same = os.path.samefile(output, source)
+        except OSError:
+            same = False
+        inside = output.is_dir() and source.resolve().is_relative_to(output.resolve())
+        if same or inside:
+            raise EvprepError(f"the output {'is' if same else 'holds'} the input {source}; write somewhere else",
+                              path=output)
+
+
+def os_error_message(err: OSError) -> EvprepError | None:
+    """A one-line error for the operating-system failures a user causes (full disk, read-only place)."""
+    code = err.errno
+    if code is None:
+        text = str(err)
+        for candidate in (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM):
+            if f"errno = {candidate}," in text:
+                code = candidate
+                break
+    if code not in (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.ENOTDIR,
+                    errno.EISDIR, errno.ENAMETOOLONG, errno.EMFILE, errno.EFBIG):
+        return None
+    name = err.filename if isinstance(err.filename, str) else None
+    where = Path(name) if name and not _inside_partial_dir(Path(name)) else (writing[0] if writing else name)
+    return EvprepError(os.strerror(code).lower(), path=where)
 
 
 def partial_path(path: Path) -> Path:
@@ -42,6 +149,7 @@ class PartialFileWriter:
         self.partial = partial_path(path)
         self.partial.unlink(missing_ok=True)
         self._closed = False
+        writing.append(path)
         return self.partial
 
     def _close_handle(self) -> None:
@@ -50,14 +158,25 @@ class PartialFileWriter:
     def _publish(self) -> Path:
         self._close_handle()
         self._closed = True
-        os.replace(self.partial, self.path)
+        check_interrupted()
+        with interrupts_deferred():
+            os.replace(self.partial, self.path)
+            _note_published(self.path)
+        self._done_writing()
         return self.path
 
+    def _done_writing(self) -> None:
+        if self.path in writing:
+            writing.remove(self.path)
+
     def abort(self) -> None:
-        if not self._closed:
-            self._close_handle()
-            self._closed = True
-        self.partial.unlink(missing_ok=True)
+        try:
+            if not self._closed:
+                self._closed = True
+                self._close_handle()
+        finally:
+            self.partial.unlink(missing_ok=True)
+            self._done_writing()
 
     def __enter__(self) -> Self:
         return self
@@ -77,7 +196,10 @@ def atomic_path(path: Path) -> Iterator[Path]:
     tmp.unlink(missing_ok=True)
     try:
         yield tmp
-        os.replace(tmp, path)
+        check_interrupted()
+        with interrupts_deferred():
+            os.replace(tmp, path)
+            _note_published(path)
     finally:
         tmp.unlink(missing_ok=True)
 
@@ -90,3 +212,101 @@ def write_text_atomic(path: Path, text: str, *, fsync: bool = False) -> Path:
             fh.flush()
             os.fsync(fh.fileno())
     return path
+
+
+# -- directories --------------------------------------------------------------------------------------
+
+
+def lock_path(path: Path) -> Path:
+    return path.with_name(f".{path.name}.lock")
+
+
+@contextmanager
+def output_lock(path: Path) -> Iterator[None]:
+    """An exclusive ``flock`` on ``.<name>.lock`` beside ``path``; a second writer gets a one-line error.
+
+    The lock file stays (deleting it while others may have it open would let two writers in).
+    """
+    lock = lock_path(path)
+    if not path.parent.is_dir():
+        raise EvprepError("output folder does not exist", path=path.parent)
+    try:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as err:
+        raise os_error_message(err) or err from None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip() or "?"
+            raise EvprepError(f"another evprep process (pid {holder}) is writing this output; wait for it to "
+                              "finish or choose another output", path=path) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield
+    finally:
+        os.close(fd)
+
+
+def _stale_siblings(path: Path) -> list[Path]:
+    return sorted(path.parent.glob(f".{path.name}{PARTIAL_DIR_MARK}*")) + sorted(
+        path.parent.glob(f".{path.name}.old-*"))
+
+
+@contextmanager
+def atomic_directory(path: Path) -> Iterator[Path]:
+    """Build a directory output in ``.<name>.partial-<pid>`` and swap it into ``path`` when the block ends.
+
+    Holds :func:`output_lock` throughout, so leftovers of killed runs (other ``.partial-*`` siblings) are
+    known to be stale and removed first. On an exception or an interrupt the partial directory is
+    removed and an existing ``path`` is untouched. The swap renames the old directory aside, the new one
+    into place, then deletes the old one, with interrupts held back.
+    """
+    path = Path(path)
+    with output_lock(path):
+        for stale in _stale_siblings(path):
+            shutil.rmtree(stale, ignore_errors=True)
+        tmp = path.with_name(f".{path.name}{PARTIAL_DIR_MARK}{os.getpid()}")
+        writing.insert(0, path)
+        try:
+            try:
+                tmp.mkdir()
+            except OSError as err:
+                raise os_error_message(err) or err from None
+            yield tmp
+            check_interrupted()
+            _swap_into_place(tmp, path)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+            if path in writing:
+                writing.remove(path)
+
+
+def _swap_into_place(tmp: Path, path: Path) -> None:
+    old = path.with_name(f".{path.name}.old-{os.getpid()}")
+    with interrupts_deferred():
+        if path.exists():
+            os.rename(path, old)
+            try:
+                os.rename(tmp, path)
+            except BaseException:
+                os.rename(old, path)
+                raise
+        else:
+            os.rename(tmp, path)
+        _note_published(path)
+        _fsync_dir(path.parent)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _fsync_dir(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from evprep.atomic import refuse_output_over_input
 from evprep.codecs import DEFAULT_CODEC
 from evprep.errors import SourceError
 from evprep.events import MAX_SPAN_US, EventChunk, MonotonicGuard, TimeOutlierFilter
@@ -62,6 +63,7 @@ def convert(
     """Stream ``source`` into a recording file at ``output`` (published atomically)."""
     started = time.perf_counter()
     output = Path(output)
+    refuse_output_over_input(output, list(source_files or []))
     # Poses first: they are small, and a source without usable positions should fail before the
     # expensive event pass.
     track = source.poses()

@@ -18,9 +18,7 @@ event count as grey, ``frames`` the intensity frame stored in the shard.
 from __future__ import annotations
 
 import json
-import os
 import re
-import shutil
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +27,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from evprep.atomic import atomic_directory, ensure_free_space, refuse_output_over_input
 from evprep.errors import ConfigError, FormatError, ShardError
 from evprep.shards import ShardSet
 
@@ -150,13 +149,14 @@ def _write_png(path: Path, image: np.ndarray) -> None:
 
 def export_vg(shard_dir: Path, output: Path, *, representation: str = "ef", splits: tuple[str, ...] = ("train", "test"),
               overwrite: bool = False, progress: bool = True) -> ExportSummary:
-    """Write the gmberton layout of ``shard_dir`` into ``output`` (built as ``output.partial``, then renamed)."""
+    """Write the gmberton layout of ``shard_dir`` into ``output`` (built aside, swapped in when complete)."""
     if representation not in REPRESENTATIONS:
         raise ConfigError(f"unknown representation {representation!r}; choose one of {', '.join(REPRESENTATIONS)}")
     output = Path(output)
+    refuse_output_over_input(output, [Path(shard_dir)])
     if output.exists() and not overwrite:
         raise ConfigError("output exists; pass --overwrite to replace it", path=output)
-    shards = ShardSet(shard_dir, verify=False)
+    shards = ShardSet(shard_dir, verify=True)  # a damaged shard must not become images
     if representation == "frames" and not shards.has_frames:
         raise ShardError("the shards have no intensity frames (split with --frames); choose --representation ef",
                          path=shard_dir)
@@ -165,34 +165,28 @@ def export_vg(shard_dir: Path, output: Path, *, representation: str = "ef", spli
     if len(rows) == 0:
         raise ShardError(f"no bins in the {' or '.join(splits)} split", path=shard_dir)
 
-    partial = output.with_name(output.name + ".partial")
-    if partial.exists():
-        shutil.rmtree(partial)
     summary = ExportSummary(output, representation)
     names: list[dict[str, Any]] = []
     try:
-        for row in tqdm(rows, desc="export", unit="image", disable=not progress):
-            b = bins.iloc[int(row)]
-            split, folder = str(b["split"]), ROLE_FOLDERS[int(b["role"])]
-            directory = partial / "images" / split / folder
-            directory.mkdir(parents=True, exist_ok=True)
-            name = vg_name(easting=float(b["easting"]), northing=float(b["northing"]), crs=shards.crs,
-                           lat=float(b["lat"]), lon=float(b["lon"]), pano_id=f"{b['recording']}-{int(b['id'])}",
-                           timestamp=int(b["t_start"]), note=str(b["recording"]))
-            _write_png(directory / name, bin_image(shards, int(row), representation))
-            summary.counts.setdefault(split, {}).setdefault(folder, 0)
-            summary.counts[split][folder] += 1
-            names.append({"id": int(b["id"]), "file": f"images/{split}/{folder}/{name}"})
-        info = {"format": "evprep.export.vg", "source": str(Path(shard_dir).resolve()), "representation":
-                representation, "crs": shards.crs, "sensor_size": list(shards.sensor_size),
-                "thresholds": shards.thresholds, "counts": summary.counts, "images": names}
-        (partial / "export.json").write_text(json.dumps(info, indent=1), encoding="utf-8")
-    except BaseException:
-        shutil.rmtree(partial, ignore_errors=True)  # an interrupted export leaves nothing behind
-        raise
+        with atomic_directory(output) as partial:
+            for row in tqdm(rows, desc="export", unit="image", disable=not progress):
+                b = bins.iloc[int(row)]
+                split, folder = str(b["split"]), ROLE_FOLDERS[int(b["role"])]
+                directory = partial / "images" / split / folder
+                directory.mkdir(parents=True, exist_ok=True)
+                name = vg_name(easting=float(b["easting"]), northing=float(b["northing"]), crs=shards.crs,
+                               lat=float(b["lat"]), lon=float(b["lon"]), pano_id=f"{b['recording']}-{int(b['id'])}",
+                               timestamp=int(b["t_start"]), note=str(b["recording"]))
+                image = bin_image(shards, int(row), representation)
+                ensure_free_space(directory, image.nbytes)
+                _write_png(directory / name, image)
+                summary.counts.setdefault(split, {}).setdefault(folder, 0)
+                summary.counts[split][folder] += 1
+                names.append({"id": int(b["id"]), "file": f"images/{split}/{folder}/{name}"})
+            info = {"format": "evprep.export.vg", "source": str(Path(shard_dir).resolve()), "representation":
+                    representation, "crs": shards.crs, "sensor_size": list(shards.sensor_size),
+                    "thresholds": shards.thresholds, "counts": summary.counts, "images": names}
+            (partial / "export.json").write_text(json.dumps(info, indent=1), encoding="utf-8")
     finally:
         shards.close()
-    if output.exists():
-        shutil.rmtree(output)
-    os.replace(partial, output)
     return summary

@@ -31,7 +31,7 @@ import hdf5plugin  # noqa: F401  (registers the Blosc filters for reading)
 import numpy as np
 
 from evprep import __version__
-from evprep.atomic import PartialFileWriter
+from evprep.atomic import PartialFileWriter, ensure_free_space
 from evprep.codecs import CODECS, DEFAULT_CODEC
 from evprep.errors import EvprepError, FormatError
 from evprep.events import EventChunk, MsIndexBuilder
@@ -40,6 +40,7 @@ from evprep.geo import LOCAL_CRS, PoseTrack
 FORMAT_NAME = "evprep.recording"
 FORMAT_VERSION = 1
 EVENT_CHUNK_ELEMENTS = 1 << 18  # HDF5 chunk of the event datasets: 256 Ki events (≈ 0.5–2 MB per array)
+BYTES_PER_EVENT = 13  # x, y 2 + 2, t 8, p 1: the most a block can take on disk (compression only shrinks it)
 
 
 class RecordingWriter(PartialFileWriter):
@@ -63,7 +64,13 @@ class RecordingWriter(PartialFileWriter):
         partial = self._start(Path(path), overwrite)
         self.codec = CODECS[codec]
         self.sensor_size = sensor_size
-        self._h5 = h5py.File(partial, "w")
+        try:
+            ensure_free_space(partial, 0, name=self.path)
+            self._h5 = h5py.File(partial, "w")
+        except BaseException:
+            self._closed = True
+            self.abort()
+            raise
         self._n_events = 0
         self._written = 0
         self._pending: list[EventChunk] = []
@@ -121,6 +128,7 @@ class RecordingWriter(PartialFileWriter):
             return
         block = EventChunk.concatenate(self._pending)
         take = len(block) if final else (len(block) // EVENT_CHUNK_ELEMENTS) * EVENT_CHUNK_ELEMENTS
+        ensure_free_space(self.partial, take * BYTES_PER_EVENT, name=self.path)
         ev = self._h5["events"]
         start = self._written
         for name in ("x", "y", "t", "p"):
@@ -161,6 +169,7 @@ class RecordingWriter(PartialFileWriter):
             grp.create_dataset("t", shape=(0,), maxshape=(None,), dtype="<i8", chunks=(4096,), track_times=False)
         grp = self._h5["frames"]
         m = len(t)
+        ensure_free_space(self.partial, m * (width * height + 8), name=self.path)
         grp["image"].resize((self._n_frames + m, height, width))
         grp["image"][self._n_frames :] = images.astype(np.uint8, copy=False)
         grp["t"].resize((self._n_frames + m,))
@@ -193,9 +202,11 @@ class RecordingWriter(PartialFileWriter):
         if not self._has_poses:
             raise ValueError("a recording needs poses before commit")
         self._flush_events(final=True)
+        ms_index = self._ms.finish()
+        ensure_free_space(self.partial, ms_index.nbytes, name=self.path)
         t_rel_offset = self._t_offset if self._t_offset is not None else 0
         self._h5.create_dataset("t_offset", data=np.int64(t_rel_offset), track_times=False)
-        self._h5.create_dataset("ms_to_idx", data=self._ms.finish(), track_times=False)
+        self._h5.create_dataset("ms_to_idx", data=ms_index, track_times=False)
         self._h5.attrs["counts"] = json.dumps(self._counts, sort_keys=True)
         return self._publish()
 

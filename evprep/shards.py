@@ -31,7 +31,7 @@ import numpy as np
 import pandas as pd
 
 from evprep import __version__
-from evprep.atomic import atomic_path
+from evprep.atomic import atomic_path, ensure_free_space
 from evprep.codecs import CODECS
 from evprep.errors import ShardError
 from evprep.manifest import FORMAT_VERSION, THRESHOLD_KEYS, check_shards, read_manifest, sha256_file
@@ -152,6 +152,9 @@ class ShardWriter:
         """Write ``<name>.partial``, then rename it; returns the shard's manifest entry."""
         final = self.directory / self.relative
         final.parent.mkdir(parents=True, exist_ok=True)
+        width, height = self.sensor_size
+        need = self.n_events * BYTES_PER_EVENT + len(self) * (100 + (width * height if self.with_frames else 0))
+        ensure_free_space(final.parent, need)
         with atomic_path(final) as tmp:
             self._write(tmp)
         self._committed = True

@@ -2,28 +2,56 @@
 
 from __future__ import annotations
 
+import signal
+import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
 import click
 
+from evprep import atomic
 from evprep.codecs import CODECS, DEFAULT_CODEC
 from evprep.errors import EvprepError
 
 F = TypeVar("F", bound=Callable[..., Any])
 
 
+def _on_interrupt(signum: int, frame: Any) -> None:
+    # Remembered as well as raised: a library that swallows the KeyboardInterrupt cannot make a run that
+    # was interrupted publish its output (atomic.check_interrupted runs before every publish).
+    atomic.interrupted.set()
+    raise KeyboardInterrupt
+
+
 class ErrorReportingGroup(click.Group):
-    """A click group that prints library errors as one ``Error: ...`` line and exits with status 1."""
+    """A click group that prints library errors as one ``Error: ...`` line and exits with status 1.
+
+    Operating-system failures a user causes (a full disk, a read-only folder) are library errors too;
+    an interrupt exits with status 130 and says whether anything was published before it came.
+    """
 
     def invoke(self, ctx: click.Context) -> Any:
+        if ctx.parent is None:
+            atomic.published.clear()
+            atomic.writing.clear()
+            atomic.interrupted.clear()
+            if threading.current_thread() is threading.main_thread():
+                signal.signal(signal.SIGINT, _on_interrupt)
         try:
             return super().invoke(ctx)
         except EvprepError as err:
             raise click.ClickException(str(err)) from None
+        except OSError as err:
+            mapped = atomic.os_error_message(err)
+            if mapped is None:
+                raise
+            raise click.ClickException(str(mapped)) from None
         except KeyboardInterrupt:
-            click.echo("Interrupted; partial output was removed.", err=True)
+            if atomic.published:
+                click.echo(f"Interrupted after {atomic.published[-1]} was complete; it is kept.", err=True)
+            else:
+                click.echo("Interrupted; partial output was removed.", err=True)
             ctx.exit(130)
 
 

@@ -10,7 +10,6 @@ Bins get ids 0..n-1 in that canonical order, so ``ShardSet(DIR).bins`` has ``id 
 
 from __future__ import annotations
 
-import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +20,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from evprep import __version__
+from evprep.atomic import atomic_directory
 from evprep.errors import ConfigError, EvprepError, SplitError
 from evprep.events import EventChunk
 from evprep.geo import LOCAL_CRS, PoseTrack, path_length, project_wgs84
@@ -118,16 +118,6 @@ def prepare_output(output: Path, overwrite: bool) -> None:
                               path=output)
 
 
-def _clear_output(output: Path) -> None:
-    # The manifest goes first: from here on the folder is not a dataset until the new manifest lands.
-    (output / MANIFEST_NAME).unlink(missing_ok=True)
-    for entry in output.iterdir():
-        if entry.is_dir():
-            shutil.rmtree(entry)
-        else:
-            entry.unlink()
-
-
 # -- the pipeline -----------------------------------------------------------------------------------
 
 
@@ -170,6 +160,18 @@ def _build(recs: list[Recording], output: Path, cfg: SplitConfig, *, overwrite: 
             raise ConfigError(f"--queries {rule.pattern!r} matches every recording: no database would be left")
     crs, tracks = shared_tracks(recs)
     prepare_output(output, overwrite)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_directory(output) as staging:
+        # Built aside and swapped in at the end: a failing run, even with --overwrite, leaves the old
+        # directory as it was, and a second split into the same output is refused by the lock.
+        manifest = _write_split(recs, staging, cfg, crs, tracks, sensor_size, progress)
+    return SplitSummary(output, manifest)
+
+
+def _write_split(recs: list[Recording], output: Path, cfg: SplitConfig, crs: str, tracks: dict[str, PoseTrack],
+                 sensor_size: tuple[int, int], progress: bool) -> dict[str, Any]:
+    names = [r.name for r in recs]
+    rule = cfg.parsed_queries
     use_frames = cfg.frames and all(r.n_frames > 0 for r in recs)
     frames_note = None if use_frames or not cfg.frames else "not every recording has frames"
 
@@ -190,8 +192,6 @@ def _build(recs: list[Recording], output: Path, cfg: SplitConfig, *, overwrite: 
         raise SplitError(f"the test split ({len(test)} bins) has no {what}; use more data, a larger "
                          "--test-fraction or another --queries rule")
 
-    output.mkdir(parents=True, exist_ok=True)
-    _clear_output(output)
     kept = table[table["split"] != REMOVED].sort_values(["split", "rec", "t_start"], kind="stable")
     kept = kept.reset_index(drop=True)
     kept["id"] = np.arange(len(kept), dtype=np.int64)
@@ -231,7 +231,7 @@ def _build(recs: list[Recording], output: Path, cfg: SplitConfig, *, overwrite: 
     manifest["counts"] = _counts(stats, table, len(kept), int(kept["ev_hi"].sub(kept["ev_lo"]).sum()))
     write_stats(stats, output / "stats.csv")
     write_manifest(output, manifest)
-    return SplitSummary(output, manifest)
+    return manifest
 
 
 def _recording_facts(recs: list[Recording], tracks: dict[str, PoseTrack], all_bins: list[RecordingBins],

@@ -239,9 +239,10 @@ def test_an_interrupted_build_leaves_no_dataset(tmp_path: Path, monkeypatch: pyt
     with pytest.raises(KeyboardInterrupt):
         make_tiny_dataset(tmp_path, seed=0)
     out = tmp_path / "shards"
-    assert not (out / "manifest.json").exists()
-    assert not list(out.rglob("*.partial"))
-    with pytest.raises(ShardError, match=r"no manifest\.json"):
+    # Built aside and swapped in only when complete: nothing under the final name, no partial left.
+    assert not out.exists()
+    assert not list(tmp_path.glob(".shards.partial-*"))
+    with pytest.raises(ShardError, match=r"no such shard directory"):
         ShardSet(out)
 
 
