@@ -184,8 +184,11 @@ class PartialFileWriter:
     def __exit__(
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
+        mapped = os_error_message(exc) if isinstance(exc, OSError) else None  # named while still writing
         if not self._closed:
             self.abort()
+        if mapped is not None:
+            raise mapped from None
 
 
 @contextmanager
@@ -276,6 +279,11 @@ def atomic_directory(path: Path) -> Iterator[Path]:
             yield tmp
             check_interrupted()
             _swap_into_place(tmp, path)
+        except OSError as err:
+            mapped = os_error_message(err)  # named while the output is still being written
+            if mapped is None:
+                raise
+            raise mapped from None
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
             if path in writing:
