@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
-from pathlib import Path
+import re
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 from evprep.atomic import write_text_atomic
@@ -42,8 +44,9 @@ def read_manifest(directory: str | os.PathLike[str]) -> dict[str, Any]:
                          path=directory)
     try:
         manifest = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ShardError(f"not valid JSON ({err})", path=path) from None
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as err:
+        raise ShardError(f"not valid JSON ({str(err).splitlines()[0] if str(err) else type(err).__name__})",
+                         path=path) from None
     if not isinstance(manifest, dict) or manifest.get("format") != MANIFEST_FORMAT:
         fmt = manifest.get("format") if isinstance(manifest, dict) else None
         raise ShardError(f"not an evprep shard manifest (format is {fmt!r}, expected {MANIFEST_FORMAT!r})",
@@ -60,10 +63,58 @@ def read_manifest(directory: str | os.PathLike[str]) -> dict[str, Any]:
         isinstance(s, dict) and {"path", "sha256", "bins", "split"} <= set(s) for s in shards
     ):
         raise ShardError("'shards' must be a list of entries with path, split, sha256 and bins", path=path)
+    for k, entry in enumerate(shards):
+        _check_shard_entry(entry, path, f"shards[{k}]")
+    if not isinstance(manifest["thresholds"], dict):
+        raise ShardError("'thresholds' must be a table of numbers", path=path, where="thresholds")
     missing = [k for k in THRESHOLD_KEYS if k not in manifest["thresholds"]]
     if missing:
         raise ShardError(f"thresholds lack {', '.join(missing)}", path=path)
+    for key in THRESHOLD_KEYS:
+        value = manifest["thresholds"][key]
+        if not _is_number(value) or not math.isfinite(value) or value < 0:
+            raise ShardError(f"expected a finite number >= 0, got {value!r}", path=path, where=f"thresholds.{key}")
+    size = manifest["sensor_size"]
+    if not (isinstance(size, list) and len(size) == 2 and all(_is_int(v) and 0 < v <= 1 << 16 for v in size)):
+        raise ShardError(f"expected [width, height] as two positive integers, got {size!r}", path=path,
+                         where="sensor_size")
+    if not isinstance(manifest["crs"], str):
+        raise ShardError(f"expected a string, got {manifest['crs']!r}", path=path, where="crs")
     return manifest
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _check_shard_entry(entry: dict[str, Any], path: Path, where: str) -> None:
+    """Types of one manifest shard entry, and a path that cannot leave the shard directory."""
+    rel = entry["path"]
+    if not isinstance(rel, str) or not rel:
+        raise ShardError(f"path must be a non-empty string, got {rel!r}", path=path, where=where)
+    parts = PurePosixPath(rel).parts
+    if rel.startswith("/") or "\\" in rel or ".." in parts or (parts and ":" in parts[0]):
+        raise ShardError(f"path {rel!r} leaves the shard directory (absolute or with '..')", path=path, where=where)
+    if entry["split"] not in SPLITS:
+        raise ShardError(f"split must be one of {', '.join(SPLITS)}, got {entry['split']!r}", path=path, where=where)
+    if not (isinstance(entry["sha256"], str) and re.fullmatch(r"[0-9a-f]{64}", entry["sha256"])):
+        raise ShardError(f"sha256 must be 64 hex digits, got {entry['sha256']!r}", path=path, where=where)
+    for key in ("bins", "events", "bytes"):
+        if key in entry and not (_is_int(entry[key]) and entry[key] >= 0):
+            raise ShardError(f"{key} must be an integer >= 0, got {entry[key]!r}", path=path, where=where)
+
+
+def shard_file(directory: Path, relative: str) -> Path:
+    """The shard file a manifest entry names, refused when it (through symlinks) lies outside ``directory``."""
+    path = directory / relative
+    if not path.resolve().is_relative_to(directory.resolve()):
+        raise ShardError(f"{relative} points outside the shard directory (a symlink to {path.resolve()})",
+                         path=directory)
+    return path
 
 
 def check_shards(directory: str | os.PathLike[str], manifest: dict[str, Any]) -> list[str]:
@@ -71,7 +122,7 @@ def check_shards(directory: str | os.PathLike[str], manifest: dict[str, Any]) ->
     directory = Path(directory)
     problems: list[str] = []
     for entry in manifest["shards"]:
-        path = directory / entry["path"]
+        path = shard_file(directory, entry["path"])
         if not path.is_file():
             problems.append(f"{entry['path']}: missing")
             continue

@@ -40,6 +40,9 @@ from evprep.geo import LOCAL_CRS, PoseTrack
 FORMAT_NAME = "evprep.recording"
 FORMAT_VERSION = 1
 EVENT_CHUNK_ELEMENTS = 1 << 18  # HDF5 chunk of the event datasets: 256 Ki events (≈ 0.5–2 MB per array)
+#: dtype kinds each dataset of a recording may have: i signed, u unsigned, f float, b bool.
+DATASET_KINDS = {"events/x": "iu", "events/y": "iu", "events/t": "iu", "events/p": "iub", "t_offset": "iu",
+                 "ms_to_idx": "iu", "poses/t": "iu", "poses/easting": "fiu", "poses/northing": "fiu"}
 BYTES_PER_EVENT = 13  # x, y 2 + 2, t 8, p 1: the most a block can take on disk (compression only shrinks it)
 
 
@@ -233,14 +236,18 @@ class Recording:
         except Exception:
             self._h5.close()
             raise
-        self.t_offset = int(self._h5["t_offset"][()])
+        self.t_offset = int(np.asarray(self._h5["t_offset"][()]).reshape(-1)[0])
         self._ms_to_idx: np.ndarray | None = None
 
     def _check_layout(self) -> None:
         fmt = self._h5.attrs.get("format")
         if fmt != FORMAT_NAME:
             raise FormatError(f"not an evprep recording (attribute format is {fmt!r})", path=self.path)
-        version = int(self._h5.attrs.get("format_version", -1))
+        try:
+            version = int(self._h5.attrs.get("format_version", -1))
+        except (TypeError, ValueError):
+            raise FormatError(f"attribute format_version is {self._h5.attrs.get('format_version')!r}, expected an "
+                              "integer", path=self.path) from None
         if version > FORMAT_VERSION:
             raise FormatError(
                 f"recording format version {version} is newer than this evprep ({FORMAT_VERSION}); upgrade evprep",
@@ -249,6 +256,32 @@ class Recording:
         missing = [name for name in self.REQUIRED if name not in self._h5]
         if missing:
             raise FormatError(f"missing datasets {', '.join(missing)}", path=self.path)
+        self._check_dtypes()
+
+    def _check_dtypes(self) -> None:
+        """Every dataset a reader relies on is a dataset of numbers of the right kind and length."""
+        for name, kinds in DATASET_KINDS.items():
+            obj = self._h5[name]
+            if not isinstance(obj, h5py.Dataset):
+                raise FormatError("is a group, expected a dataset", path=self.path, where=name)
+            if obj.dtype.kind not in kinds:
+                raise FormatError(f"has dtype {obj.dtype}, expected {'integers' if 'f' not in kinds else 'numbers'}",
+                                  path=self.path, where=name)
+            if name == "t_offset" and obj.shape not in ((), (1,)):
+                raise FormatError(f"has shape {obj.shape}, expected a scalar", path=self.path, where=name)
+            if name != "t_offset" and obj.ndim != 1:
+                raise FormatError(f"has shape {obj.shape}, expected one dimension", path=self.path, where=name)
+        n = {f: self._h5[f"events/{f}"].shape[0] for f in "xytp"}
+        if len(set(n.values())) != 1:
+            raise FormatError("events/x, y, t, p differ in length (" + ", ".join(f"{k} {v}" for k, v in n.items())
+                              + ")", path=self.path)
+        poses = {f: self._h5[f"poses/{f}"].shape[0] for f in ("t", "easting", "northing")}
+        if len(set(poses.values())) != 1:
+            raise FormatError("poses/t, easting, northing differ in length", path=self.path)
+        sensor = [self._h5.attrs.get(k) for k in ("sensor_width", "sensor_height")]
+        if not all(isinstance(v, int | np.integer) and 0 < int(v) <= 1 << 16 for v in sensor):
+            raise FormatError(f"sensor_width/sensor_height attributes are {sensor}, expected positive integers",
+                              path=self.path)
 
     # -- metadata ---------------------------------------------------------------------------------
     @property

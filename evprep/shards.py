@@ -34,7 +34,7 @@ from evprep import __version__
 from evprep.atomic import atomic_path, ensure_free_space
 from evprep.codecs import CODECS
 from evprep.errors import ShardError
-from evprep.manifest import FORMAT_VERSION, THRESHOLD_KEYS, check_shards, read_manifest, sha256_file
+from evprep.manifest import FORMAT_VERSION, THRESHOLD_KEYS, check_shards, read_manifest, sha256_file, shard_file
 
 SHARD_FORMAT = "evprep.shard"
 #: Chosen by pipelines/bench/bench_split.py: random bin reads are the trainer's hot path (docs/split.md).
@@ -275,13 +275,19 @@ class ShardSet:
     def _load_bins(self) -> pd.DataFrame:
         parts: list[pd.DataFrame] = []
         for entry in self.manifest["shards"]:
-            path = self.directory / entry["path"]
+            path = shard_file(self.directory, entry["path"])
             try:
                 with h5py.File(path, "r") as h5:
                     if h5.attrs.get("format") != SHARD_FORMAT:
                         raise ShardError(f"not an evprep shard (format {h5.attrs.get('format')!r})", path=path)
                     grp = h5["bins"]
-                    offsets = grp["event_offset"][:].astype(np.int64)
+                    offsets = grp["event_offset"][:]
+                    n_events = h5["events/t"].shape[0]
+                    if offsets.dtype.kind not in "iu" or len(offsets) == 0 or offsets[0] != 0 or (
+                            np.diff(offsets.astype(np.int64)) < 0).any() or int(offsets[-1]) != n_events:
+                        raise ShardError(f"bins/event_offset is not 0..{n_events} non-decreasing integers",
+                                         path=path)
+                    offsets = offsets.astype(np.int64)
                     n = len(offsets) - 1
                     if n != int(entry["bins"]):
                         raise ShardError(f"has {n} bins, the manifest says {entry['bins']}", path=path)
@@ -301,7 +307,7 @@ class ShardSet:
                         "shard": entry["path"],
                         "row": np.arange(n, dtype=np.int64),
                     })
-            except (OSError, KeyError) as err:
+            except (OSError, KeyError, ValueError, TypeError) as err:
                 raise ShardError(f"cannot read the shard's bins table ({err})", path=path) from None
             self._offsets.append(offsets)
             parts.append(frame)
@@ -321,7 +327,7 @@ class ShardSet:
             self._pid = pid
         handle = self._files.get(shard)
         if handle is None:
-            handle = _OpenShard(self.directory / self._shard_paths[shard])
+            handle = _OpenShard(shard_file(self.directory, self._shard_paths[shard]))
             self._files[shard] = handle
         return handle
 

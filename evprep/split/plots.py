@@ -72,7 +72,7 @@ def plot_split(manifest: dict[str, Any], bins: pd.DataFrame, output: str | os.Pa
 def plot_shard_dir(directory: str | os.PathLike[str], output: str | os.PathLike[str]) -> Path:
     from evprep.shards import ShardSet
 
-    shards = ShardSet(directory, verify=False)
+    shards = ShardSet(directory, verify=True)  # never plot bins of a damaged shard
     try:
         return plot_split(shards.manifest, shards.bins, output)
     finally:

@@ -78,10 +78,10 @@ def stats_from_parts(manifest: dict[str, Any], bins: pd.DataFrame) -> pd.DataFra
 
 
 def shard_stats(directory: str | os.PathLike[str]) -> pd.DataFrame:
-    """The table of a shard directory (reads the manifest and the bins tables; checksums are verify's job)."""
+    """The table of a shard directory, from the manifest and the bins tables of shards whose sha256 matches."""
     from evprep.shards import ShardSet
 
-    shards = ShardSet(Path(directory), verify=False)
+    shards = ShardSet(Path(directory), verify=True)
     try:
         return stats_from_parts(shards.manifest, shards.bins)
     finally:
@@ -118,6 +118,8 @@ def shard_dir_summary(directory: str | os.PathLike[str]) -> dict[str, Any]:
         "bytes": sum(int(s.get("bytes", 0)) for s in m["shards"]),
         "counts": c,
         "guarantee": g,
+        # info reads the manifest only: the shards' checksums are evprep verify's (and stats', plot's) job.
+        "checksums_verified": False,
     }
 
 
@@ -140,6 +142,6 @@ def format_shard_dir_summary(s: dict[str, Any]) -> list[str]:
         f"  guarantee   no test bin within {g.get('buffer_m', 0):g} m of a training bin: "
         + ("holds" if g.get("holds") else "DOES NOT HOLD")
         + (f" (minimum distance {dmin:.1f} m)" if dmin is not None else " (no training split)"),
-        f"  size        {s['bytes'] / 1e6:,.1f} MB",
+        f"  size        {s['bytes'] / 1e6:,.1f} MB (shard checksums not verified: run evprep verify)",
     ]
     return lines
