@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import signal
 import threading
 from collections.abc import Callable
@@ -53,6 +54,83 @@ class ErrorReportingGroup(click.Group):
             else:
                 click.echo("Interrupted; partial output was removed.", err=True)
             ctx.exit(130)
+
+
+class _OneLineParam(click.ParamType):
+    """A parameter type whose refusals are one ``Error: --option: what`` line with exit status 1 (a bad
+    value, unlike a misspelt option, needs no usage text)."""
+
+    def fail(self, message: str, param: click.Parameter | None = None, ctx: click.Context | None = None) -> Any:
+        name = (param.opts[0] if param is not None and param.opts else None) or (param.name if param else None)
+        raise click.ClickException(f"{name}: {message}" if name else message)
+
+
+class FiniteFloat(_OneLineParam):
+    """A float option that must be finite and inside ``[min, max]`` (open ends with ``min_open``/``max_open``).
+
+    click's own ``float`` accepts ``nan``, ``inf`` and ``1e300``, which then flow into the library as if they
+    were settings; here they are refused where they are parsed, with the option's name.
+    """
+
+    name = "number"
+
+    def __init__(self, min: float | None = None, max: float | None = None, *, min_open: bool = False,
+                 max_open: bool = False) -> None:
+        self.min, self.max, self.min_open, self.max_open = min, max, min_open, max_open
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> float:
+        if isinstance(value, float):
+            number = value
+        else:
+            try:
+                number = float(value)
+            except (TypeError, ValueError):
+                self.fail(f"{value!r} is not a number", param, ctx)
+        if not math.isfinite(number):
+            self.fail(f"{value!r} is not a finite number", param, ctx)
+        low_bad = self.min is not None and (number <= self.min if self.min_open else number < self.min)
+        high_bad = self.max is not None and (number >= self.max if self.max_open else number > self.max)
+        if low_bad or high_bad:
+            self.fail(f"{value} is not in {self._range()}", param, ctx)
+        return number
+
+    def _range(self) -> str:
+        low = "(-inf" if self.min is None else ("(" if self.min_open else "[") + f"{self.min:g}"
+        high = "inf)" if self.max is None else f"{self.max:g}" + (")" if self.max_open else "]")
+        return f"{low}, {high}"
+
+
+class BoundedInt(_OneLineParam):
+    """An integer option inside ``[min, max]`` (``1e3`` or ``2.5`` are not integers)."""
+
+    name = "integer"
+
+    def __init__(self, min: int | None = None, max: int | None = None) -> None:
+        self.min, self.max = min, max
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            number = value
+        else:
+            try:
+                number = int(str(value).strip(), 10)
+            except ValueError:
+                self.fail(f"{value!r} is not an integer", param, ctx)
+        if (self.min is not None and number < self.min) or (self.max is not None and number > self.max):
+            low = "-inf" if self.min is None else str(self.min)
+            high = "inf" if self.max is None else str(self.max)
+            self.fail(f"{number} is not in [{low}, {high}]", param, ctx)
+        return number
+
+
+#: Distances in metres: positive and at most the size of the Earth [ours].
+METRES = FiniteFloat(0, 4e7, min_open=True)
+#: Rates, thresholds, sizes: finite, and bounded far beyond any real setting [ours].
+POSITIVE = FiniteFloat(0, 1e9, min_open=True)
+NON_NEGATIVE = FiniteFloat(0, 1e9)
+FRACTION = FiniteFloat(0, 1, min_open=True)
+#: Seeds: numpy's generators take any non-negative integer; bounded to 64 bits to stay portable.
+SEED = BoundedInt(0, 2**63 - 1)
 
 
 def output_option(help_text: str = "Output file.") -> Callable[[F], F]:

@@ -7,6 +7,8 @@ from pathlib import Path
 import click
 
 from evprep.cli.common import (
+    BoundedInt,
+    FiniteFloat,
     compression_option,
     existing_file,
     frames_option,
@@ -92,7 +94,7 @@ def convert_ddd17(recording: Path, output: Path, frames: bool, rotate180: bool, 
               help="Events: the denoised .parquet (t, x, y, p) or the original .bag (/dvs/events).")
 @click.option("--nmea", required=True, type=click.Path(path_type=Path), help="The traverse's .nmea GPS file.")
 @output_option("Recording file to write (.h5).")
-@click.option("--gps-offset", type=float, default=None,
+@click.option("--gps-offset", type=FiniteFloat(-1e9, 1e9), default=None,
               help="Seconds added to the NMEA times. Default: from the traverse's published video_beginning.")
 @click.option("--traverse", type=click.Choice(["sunset1", "sunset2", "daytime", "night", "morning", "sunrise"]),
               default=None, help="Which traverse (default: recognised from the file names).")
@@ -139,7 +141,7 @@ def _parse_size(value: str | None) -> tuple[int, int] | None:
 @click.option("--poses", type=click.Path(path_type=Path),
               help="CSV with timestamp_us,latitude,longitude or timestamp_us,easting,northing (events' clock).")
 @click.option("--sensor-size", help="WIDTHxHEIGHT (default: DSEC 640x480, v2e 346x260 or its frames' size).")
-@click.option("--time-offset", type=int, default=None,
+@click.option("--time-offset", type=BoundedInt(-(2**62), 2**62), default=None,
               help="µs added to the event times (default: DSEC's /t_offset; 0 for v2e).")
 @frames_option
 @compression_option

@@ -168,6 +168,12 @@ def parse_queries(text: str) -> QueryRule:
 
 def validate(cfg: SplitConfig) -> SplitConfig:
     """Check every value and every combination; raises :class:`ConfigError` with a whole sentence."""
+    for name in FIELD_NAMES:
+        value = getattr(cfg, name)
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(f"{name} must be a finite number, got {value}")
+    if cfg.seed < 0:
+        raise ConfigError(f"seed must be 0 or more, got {cfg.seed}")
     window = cfg.parsed_window
     stride = cfg.parsed_stride
     cfg.parsed_queries  # noqa: B018 - parses and raises on a bad rule
