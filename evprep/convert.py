@@ -4,22 +4,25 @@ from __future__ import annotations
 
 import datetime as dt
 import time
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from tqdm import tqdm
 
-from evprep.atomic import refuse_output_over_input
+from evprep.atomic import os_error_message, refuse_output_over_input
 from evprep.codecs import DEFAULT_CODEC
-from evprep.errors import SourceError
+from evprep.errors import EvprepError, FormatError, SourceError
 from evprep.events import MAX_SPAN_US, EventChunk, MonotonicGuard, TimeOutlierFilter
 from evprep.geo import path_length
 from evprep.recording import RecordingWriter
 from evprep.sources.base import Source
 from evprep.summary import format_counts
 
+T = TypeVar("T")
 FRAME_BATCH = 32
 HINT_MARGIN_US = 60_000_000
 
@@ -66,7 +69,8 @@ def convert(
     refuse_output_over_input(output, list(source_files or []))
     # Poses first: they are small, and a source without usable positions should fail before the
     # expensive event pass.
-    track = source.poses()
+    with _reading(source, "poses", source_files):
+        track = source.poses()
     if len(track) < 2:
         raise SourceError("fewer than two valid position fixes; nothing to align the events with",
                           path=source_files[0] if source_files else None)
@@ -83,7 +87,7 @@ def convert(
         codec=codec, overwrite=overwrite,
     ) as writer:
         bar = tqdm(desc=f"events {output.name}", unit="ev", unit_scale=True, disable=not progress, leave=False)
-        for chunk in outliers.stream(source.events()):
+        for chunk in outliers.stream(_guarded(source.events(), source, "events", source_files)):
             chunk = guard.apply(chunk)
             _check_span(writer.time_range, chunk, where)
             writer.add_events(chunk)
@@ -98,7 +102,7 @@ def convert(
             fbar = tqdm(desc=f"frames {output.name}", unit="frame", disable=not progress, leave=False)
             batch_t: list[int] = []
             batch_img: list[np.ndarray] = []
-            for frame in source.frames():
+            for frame in _guarded(source.frames(), source, "frames", source_files):
                 batch_t.append(frame.t)
                 batch_img.append(frame.image)
                 if len(batch_t) == FRAME_BATCH:
@@ -112,11 +116,13 @@ def convert(
                 fbar.update(len(batch_t))
             fbar.close()
         writer.set_poses(track)
-        counts = dict(source.counts())
+        with _reading(source, "events", source_files):
+            counts = dict(source.counts())
+            description = source.describe()
         for key, value in [*outliers.counts().items(), *guard.counts().items()]:
             counts[key] = counts.get(key, 0) + value
         writer.add_counts(counts)
-        writer.set_attr("source", source.describe())
+        writer.set_attr("source", description)
         for key, value in (extra_attrs or {}).items():
             writer.set_attr(key, value)
         n_events = writer.n_events
@@ -126,6 +132,59 @@ def convert(
         duration_s=(span[1] - span[0]) / 1e6, distance_m=path_length(track), crs=track.crs,
         counts=counts, seconds=time.perf_counter() - started,
     )
+
+
+#: Where each part of a source is read from, by the attribute names the sources use for their files.
+_FILE_ATTRS = {"poses": ("gt_path", "nmea_path", "poses_csv", "path", "data_path", "events_path"),
+               "events": ("data_path", "events_path", "path"), "frames": ("data_path", "events_path", "path")}
+
+
+def _file_of(source: Source, phase: str, source_files: list[Path] | None) -> Path | None:
+    for attr in _FILE_ATTRS[phase]:
+        value = getattr(source, attr, None)
+        if isinstance(value, str | Path):
+            return Path(value)
+    return source_files[0] if source_files else None
+
+
+def _damage_types() -> tuple[type[BaseException], ...]:
+    kinds: list[type[BaseException]] = [OSError, RuntimeError]
+    try:
+        import pyarrow as pa
+
+        kinds.append(pa.ArrowException)
+    except ImportError:  # pragma: no cover - pyarrow is a dependency
+        pass
+    return tuple(kinds)
+
+
+@contextmanager
+def _reading(source: Source, phase: str, source_files: list[Path] | None) -> Iterator[None]:
+    """Damage a reader meets mid-stream (a chunk that does not decompress, HDF5 metadata pointing past the
+    end) becomes a one-line error naming the file; a library error without a file gets the file's name."""
+    try:
+        yield
+    except EvprepError as err:
+        if err.path is not None:
+            raise
+        raise type(err)(err.reason, path=_file_of(source, phase, source_files), where=err.where) from None
+    except _damage_types() as err:
+        if isinstance(err, OSError) and err.errno is not None and os_error_message(err) is not None:
+            raise  # the operating system refusing (a full disk, a read-only folder), not damage
+        first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+        raise FormatError(f"damaged or unreadable data while reading the {phase} ({first})",
+                          path=_file_of(source, phase, source_files)) from None
+
+
+def _guarded(items: Iterable[T], source: Source, phase: str, source_files: list[Path] | None) -> Iterator[T]:
+    it = iter(items)
+    while True:
+        with _reading(source, phase, source_files):
+            try:
+                item = next(it)
+            except StopIteration:
+                return
+        yield item
 
 
 def _check_span(written: tuple[int, int] | None, chunk: EventChunk, where: Path | None) -> None:

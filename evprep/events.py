@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from evprep.errors import FormatError
+
 X_DTYPE = np.dtype("<u2")
 Y_DTYPE = np.dtype("<u2")
 T_DTYPE = np.dtype("<i8")
@@ -112,6 +114,9 @@ def checked_chunk(
     """
     width, height = sensor_size
     x, y, t, p = np.asarray(x), np.asarray(y), np.asarray(t), np.asarray(p)
+    for name, values in (("x", x), ("y", y), ("t", t), ("p", p)):
+        if values.dtype.kind not in "iufb":
+            raise FormatError(f"event {name} has dtype {values.dtype}, expected numbers")
     with np.errstate(invalid="ignore"):
         inside = (x >= 0) & (x < width) & (y >= 0) & (y < height)  # False for NaN
         if t.dtype.kind == "f":
@@ -119,10 +124,8 @@ def checked_chunk(
             t_ok = np.isfinite(t_us) & (np.abs(t_us) < T_LIMIT_US)
         elif t.dtype.kind == "u":
             t_ok = t < np.uint64(T_LIMIT_US)
-        elif t.dtype.kind in "ib":
-            t_ok = np.abs(t.astype(np.int64, copy=False)) < T_LIMIT_US if t.dtype.itemsize == 8 else None
         else:
-            raise ValueError(f"event times have dtype {t.dtype}, expected numbers")
+            t_ok = np.abs(t.astype(np.int64, copy=False)) < T_LIMIT_US if t.dtype.itemsize == 8 else None
         p_ok = np.isfinite(p) if p.dtype.kind == "f" else None
     keep = inside
     for key, ok in (("events_out_of_bounds", inside), ("events_time_invalid", t_ok),

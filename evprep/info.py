@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import datetime as dt
-import json
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +16,7 @@ def recording_summary(path: Path) -> dict[str, Any]:
         t0, t1 = rec.time_range()
         track = rec.poses()
         duration = (t1 - t0) / 1e6
-        files = json.loads(rec.attrs.get("source_files", "[]"))
+        files = rec.json_attr("source_files", [])
         return {
             "path": str(path),
             "format_version": int(rec.attrs["format_version"]),

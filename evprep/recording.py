@@ -236,7 +236,7 @@ class Recording:
         except Exception:
             self._h5.close()
             raise
-        self.t_offset = int(np.asarray(self._h5["t_offset"][()]).reshape(-1)[0])
+        self.t_offset = int(np.asarray(self._get("t_offset", ())).reshape(-1)[0])
         self._ms_to_idx: np.ndarray | None = None
 
     def _check_layout(self) -> None:
@@ -283,6 +283,14 @@ class Recording:
             raise FormatError(f"sensor_width/sensor_height attributes are {sensor}, expected positive integers",
                               path=self.path)
 
+    def _get(self, name: str, selection: Any = slice(None)) -> np.ndarray:
+        """A dataset read; damage met here (a chunk that does not decompress) is a one-line error."""
+        try:
+            return self._h5[name][selection]
+        except (OSError, RuntimeError, KeyError) as err:
+            first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+            raise FormatError(f"cannot read ({first}); the file is damaged", path=self.path, where=name) from None
+
     # -- metadata ---------------------------------------------------------------------------------
     @property
     def attrs(self) -> dict[str, Any]:
@@ -306,7 +314,17 @@ class Recording:
 
     @property
     def counts(self) -> dict[str, int]:
-        return json.loads(self._h5.attrs.get("counts", "{}"))
+        return self.json_attr("counts", {})
+
+    def json_attr(self, name: str, default: Any) -> Any:
+        """A JSON-valued root attribute (``counts``, ``source_files``, ``source``); damage is a one-line error."""
+        raw = self._h5.attrs.get(name)
+        if raw is None:
+            return default
+        try:
+            return json.loads(raw)
+        except (json.JSONDecodeError, TypeError, UnicodeDecodeError):
+            raise FormatError("is not valid JSON", path=self.path, where=f"attribute {name}") from None
 
     @property
     def n_events(self) -> int:
@@ -319,7 +337,7 @@ class Recording:
     @property
     def ms_to_idx(self) -> np.ndarray:
         if self._ms_to_idx is None:
-            self._ms_to_idx = self._h5["ms_to_idx"][:]
+            self._ms_to_idx = self._get("ms_to_idx")
         return self._ms_to_idx
 
     def time_range(self) -> tuple[int, int]:
@@ -327,13 +345,14 @@ class Recording:
         n = self.n_events
         if n == 0:
             return self.t_offset, self.t_offset
-        t = self._h5["events/t"]
-        return self.t_offset + int(t[0]), self.t_offset + int(t[n - 1])
+        first, last = self._get("events/t", slice(0, 1)), self._get("events/t", slice(n - 1, n))
+        return self.t_offset + int(first[0]), self.t_offset + int(last[0])
 
     # -- events -----------------------------------------------------------------------------------
     def _read(self, lo: int, hi: int) -> EventChunk:
-        ev = self._h5["events"]
-        return EventChunk(ev["x"][lo:hi], ev["y"][lo:hi], ev["t"][lo:hi] + self.t_offset, ev["p"][lo:hi])
+        sel = slice(lo, hi)
+        return EventChunk(self._get("events/x", sel), self._get("events/y", sel),
+                          self._get("events/t", sel) + self.t_offset, self._get("events/p", sel))
 
     def index_range(self, t_start: int, t_end: int) -> tuple[int, int]:
         """Event indices [lo, hi) of events with absolute ``t_start <= t < t_end`` (via ms_to_idx)."""
@@ -345,7 +364,7 @@ class Recording:
         ms0 = min(max(rel0 // 1000, 0), n_ms - 1)
         ms1 = min(max(-(-rel1 // 1000), 0), n_ms - 1)
         lo_guess, hi_guess = int(ms[ms0]), int(ms[ms1])
-        t = self._h5["events/t"][lo_guess:hi_guess]
+        t = self._get("events/t", slice(lo_guess, hi_guess))
         lo = lo_guess + int(np.searchsorted(t, rel0, side="left"))
         hi = lo_guess + int(np.searchsorted(t, rel1, side="left"))
         return lo, hi
@@ -368,24 +387,24 @@ class Recording:
         n = grp["t"].shape[0]
 
         def get(name: str) -> np.ndarray:
-            return grp[name][:] if name in grp else np.full(n, np.nan)
+            return self._get(f"poses/{name}") if name in grp else np.full(n, np.nan)
 
         return PoseTrack(
-            t=grp["t"][:], easting=grp["easting"][:], northing=grp["northing"][:], lat=get("lat"),
+            t=get("t"), easting=get("easting"), northing=get("northing"), lat=get("lat"),
             lon=get("lon"), alt=get("alt"), crs=self.crs,
         )
 
     def frame_times(self) -> np.ndarray:
-        return self._h5["frames/t"][:] if "frames" in self._h5 else np.empty(0, np.int64)
+        return self._get("frames/t") if "frames" in self._h5 else np.empty(0, np.int64)
 
     def frame(self, index: int) -> np.ndarray:
-        return self._h5["frames/image"][index]
+        return self._get("frames/image", index)
 
     def iter_frames(self, batch: int = 64) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         """Yields (t, images) batches."""
         for lo in range(0, self.n_frames, batch):
             hi = min(lo + batch, self.n_frames)
-            yield self._h5["frames/t"][lo:hi], self._h5["frames/image"][lo:hi]
+            yield self._get("frames/t", slice(lo, hi)), self._get("frames/image", slice(lo, hi))
 
     # -- lifecycle --------------------------------------------------------------------------------
     def close(self) -> None:

@@ -25,6 +25,38 @@ def _on_interrupt(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt
 
 
+def _hdf5_damage(err: BaseException) -> str | None:
+    """The last line of defence for HDF5 damage met outside a reader's own checks (metadata pointing past
+    the end of the file, a chunk that does not decompress): h5py raises OSError or RuntimeError without a
+    file name, so the name is taken from the h5py object the failing call was made on."""
+    if not isinstance(err, OSError | RuntimeError) or (isinstance(err, OSError) and err.errno is not None):
+        return None
+    tb = err.__traceback__
+    filename = reader_file = None
+    from_h5py = False
+    while tb is not None:
+        frame = tb.tb_frame
+        module = frame.f_globals.get("__name__", "")
+        if module.startswith("evprep"):  # the innermost evprep reader that names its file
+            owner = frame.f_locals.get("self")
+            named = getattr(owner, "path", None) if owner is not None else frame.f_locals.get("path")
+            reader_file = str(named) if isinstance(named, str | Path) else reader_file
+        if module.startswith("h5py"):
+            from_h5py = True
+            owner = frame.f_locals.get("self")
+            try:
+                name = owner.file.filename if owner is not None else None
+            except Exception:  # a damaged object may not even know its file
+                name = None
+            filename = filename or (name if isinstance(name, str) else None)
+        tb = tb.tb_next
+    if not from_h5py:
+        return None
+    first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+    filename = filename or reader_file
+    return f"{filename + ': ' if filename else ''}damaged HDF5 file ({first})"
+
+
 class ErrorReportingGroup(click.Group):
     """A click group that prints library errors as one ``Error: ...`` line and exits with status 1.
 
@@ -43,11 +75,14 @@ class ErrorReportingGroup(click.Group):
             return super().invoke(ctx)
         except EvprepError as err:
             raise click.ClickException(str(err)) from None
-        except OSError as err:
-            mapped = atomic.os_error_message(err)
-            if mapped is None:
+        except (OSError, RuntimeError) as err:
+            mapped = atomic.os_error_message(err) if isinstance(err, OSError) else None
+            if mapped is not None:
+                raise click.ClickException(str(mapped)) from None
+            damage = _hdf5_damage(err)
+            if damage is None:
                 raise
-            raise click.ClickException(str(mapped)) from None
+            raise click.ClickException(damage) from None
         except KeyboardInterrupt:
             if atomic.published:
                 click.echo(f"Interrupted after {atomic.published[-1]} was complete; it is kept.", err=True)

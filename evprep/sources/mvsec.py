@@ -26,6 +26,7 @@ from evprep.sources.base import Frame, open_h5, sniff_format
 from evprep.sources.rosbag import (
     EventArrayStream,
     available_topics,
+    bag_messages,
     check_topic_type,
     deserialize,
     image_frames,
@@ -82,8 +83,15 @@ def open_mvsec(
     return MvsecHdf5Source(data, gt, camera)
 
 
+def _deserialize_or_none(raw: Any, msgtype: str) -> Any:
+    try:
+        return deserialize(raw, msgtype)
+    except Exception:
+        return None
+
+
 def _valid_fix_mask(status: np.ndarray, lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
-    return (status >= 0) & np.isfinite(lat) & np.isfinite(lon)
+    return (status >= 0) & np.isfinite(lat) & np.isfinite(lon) & (np.abs(lat) <= 90) & (np.abs(lon) <= 180)
 
 
 class MvsecBagSource:
@@ -126,7 +134,7 @@ class MvsecBagSource:
             if conns:
                 check_topic_type(conns, path, self.topics.pose, POSE_STAMPED)
                 self._position_topic = self.topics.pose
-                return self._pose_track(bag, conns)
+                return self._pose_track(path, bag, conns)
         where = self.gt_path or self.data_path
         bag = self._gt or self._data
         raise SourceError(
@@ -136,8 +144,11 @@ class MvsecBagSource:
 
     def _gps_track(self, path: Path, bag: Any, conns: list[Any]) -> PoseTrack:
         t, lat, lon, alt, status = [], [], [], [], []
-        for _conn, t_ns, raw in bag.messages(connections=conns):
-            msg = deserialize(raw, NAVSATFIX)
+        for _conn, t_ns, raw in bag_messages(bag, conns, path, self.topics.gps):
+            msg = _deserialize_or_none(raw, NAVSATFIX)
+            if msg is None:
+                self._counts["gps_messages_damaged"] = self._counts.get("gps_messages_damaged", 0) + 1
+                continue
             t.append(stamp_us(msg.header, t_ns))
             lat.append(msg.latitude)
             lon.append(msg.longitude)
@@ -158,10 +169,13 @@ class MvsecBagSource:
         self._counts["gps_fixes_duplicate_time"] = dup
         return track
 
-    def _pose_track(self, bag: Any, conns: list[Any]) -> PoseTrack:
+    def _pose_track(self, path: Path, bag: Any, conns: list[Any]) -> PoseTrack:
         t, x, y, z = [], [], [], []
-        for _conn, t_ns, raw in bag.messages(connections=conns):
-            msg = deserialize(raw, POSE_STAMPED)
+        for _conn, t_ns, raw in bag_messages(bag, conns, path, self.topics.pose):
+            msg = _deserialize_or_none(raw, POSE_STAMPED)
+            if msg is None:
+                self._counts["poses_damaged"] = self._counts.get("poses_damaged", 0) + 1
+                continue
             p = msg.pose.position
             if not (math.isfinite(p.x) and math.isfinite(p.y)):
                 self._counts["poses_invalid"] = self._counts.get("poses_invalid", 0) + 1
@@ -217,6 +231,9 @@ class MvsecHdf5Source:
             found = _list_datasets(self._h5)
             raise SourceError(f"no dataset {self._events_key}; the file has: {found}", path=data)
         ds = self._h5[self._events_key]
+        if not isinstance(ds, h5py.Dataset) or ds.dtype.kind not in "iuf":
+            what = "a group" if not isinstance(ds, h5py.Dataset) else f"dtype {ds.dtype}"
+            raise FormatError(f"{self._events_key} has {what}, expected an (N, 4) array of numbers", path=data)
         if ds.ndim != 2 or ds.shape[1] != 4:
             raise FormatError(f"{self._events_key} has shape {ds.shape}, expected (N, 4) [x, y, t, p]", path=data)
 

@@ -31,8 +31,9 @@ def open_bag(path: Path) -> Any:
     reader = Reader(path)
     try:
         reader.open()
-    except ReaderError as err:
-        reason = str(err).rstrip(".")
+    except (ReaderError, AssertionError, struct.error, ValueError, KeyError, IndexError, UnicodeDecodeError) as err:
+        # rosbags checks some of its index with assert: damage there is a damaged bag, not a bug here.
+        reason = str(err).rstrip(".") or type(err).__name__
         if "magic" in reason.lower() or "empty" in reason.lower():
             raise FormatError("not a ROS1 bag (no '#ROSBAG V2.0' header)", path=path) from err
         raise FormatError(f"{_damage_reason(path, reason)}; an interrupted recording can be repaired with "
@@ -55,6 +56,29 @@ def _damage_reason(path: Path, rosbags_reason: str) -> str:
                     f"but the file ends at byte {size:,}")
         return f"damaged ROS bag: the index at byte {index_pos:,} cannot be read ({rosbags_reason})"
     return f"damaged ROS bag: no readable bag header ({rosbags_reason})"
+
+
+def bag_messages(reader: Any, conns: list[Any], path: Path, topic: str) -> Iterator[tuple[Any, int, Any]]:
+    """``reader.messages(connections=conns)`` with damage inside the bag (a chunk that does not decompress,
+    an index that disagrees with its records) as a one-line :class:`FormatError` naming the message."""
+    from rosbags.rosbag1 import ReaderError
+
+    index = 0
+    it = iter(reader.messages(connections=conns))
+    while True:
+        try:
+            item = next(it)
+        except StopIteration:
+            return
+        except (ReaderError, AssertionError, struct.error, ValueError, KeyError, IndexError, OSError, EOFError,
+                UnicodeDecodeError) as err:
+            if isinstance(err, OSError) and err.errno is not None:
+                raise  # a real I/O failure (the disk), not damage in the bag
+            reason = str(err).strip().rstrip(".") or type(err).__name__
+            raise FormatError(f"damaged ROS bag after message {index} ({reason}); try 'rosbag reindex' or a "
+                              "fresh copy", path=path, where=f"topic {topic}") from None
+        index += 1
+        yield item
 
 
 def topic_connections(reader: Any, topic: str) -> list[Any]:
@@ -159,7 +183,7 @@ class EventArrayStream:
         pending: list[np.ndarray] = []
         pending_n = 0
         first_message = 0
-        for _conn, _t_ns, raw in self.reader.messages(connections=self.conns):
+        for _conn, _t_ns, raw in bag_messages(self.reader, self.conns, self.path, self.topic):
             self.messages += 1
             try:
                 packed = decode_event_array(raw)
@@ -267,8 +291,12 @@ def image_frames(reader: Any, path: Path, topic: str, sensor_size: tuple[int, in
     check_topic_type(conns, path, topic, IMAGE)
     width, height = sensor_size
     skipped = 0
-    for _conn, t_ns, raw in reader.messages(connections=conns):
-        msg = deserialize(raw, IMAGE)
+    for _conn, t_ns, raw in bag_messages(reader, conns, path, topic):
+        try:
+            msg = deserialize(raw, IMAGE)
+        except Exception:
+            skipped += 1
+            continue
         image = image_to_grey(msg)
         if image is None or image.shape != (height, width):
             skipped += 1
