@@ -13,7 +13,7 @@ from typing import Any, TypeVar
 import numpy as np
 from tqdm import tqdm
 
-from evprep.atomic import os_error_message, refuse_output_over_input
+from evprep.atomic import check_interrupted, os_error_message, refuse_output_over_input
 from evprep.codecs import DEFAULT_CODEC
 from evprep.errors import EvprepError, FormatError, SourceError
 from evprep.events import MAX_SPAN_US, EventChunk, MonotonicGuard, TimeOutlierFilter
@@ -88,6 +88,7 @@ def convert(
     ) as writer:
         bar = tqdm(desc=f"events {output.name}", unit="ev", unit_scale=True, disable=not progress, leave=False)
         for chunk in outliers.stream(_guarded(source.events(), source, "events", source_files)):
+            check_interrupted()
             chunk = guard.apply(chunk)
             _check_span(writer.time_range, chunk, where)
             writer.add_events(chunk)
@@ -103,6 +104,7 @@ def convert(
             batch_t: list[int] = []
             batch_img: list[np.ndarray] = []
             for frame in _guarded(source.frames(), source, "frames", source_files):
+                check_interrupted()
                 batch_t.append(frame.t)
                 batch_img.append(frame.image)
                 if len(batch_t) == FRAME_BATCH:

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from evprep.atomic import atomic_directory, ensure_free_space, refuse_output_over_input
+from evprep.atomic import atomic_directory, check_interrupted, ensure_free_space, refuse_output_over_input
 from evprep.errors import ConfigError, FormatError, ShardError
 from evprep.shards import ShardSet
 
@@ -170,6 +170,7 @@ def export_vg(shard_dir: Path, output: Path, *, representation: str = "ef", spli
     try:
         with atomic_directory(output) as partial:
             for row in tqdm(rows, desc="export", unit="image", disable=not progress):
+                check_interrupted()
                 b = bins.iloc[int(row)]
                 split, folder = str(b["split"]), ROLE_FOLDERS[int(b["role"])]
                 directory = partial / "images" / split / folder

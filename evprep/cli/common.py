@@ -18,11 +18,30 @@ from evprep.errors import EvprepError
 F = TypeVar("F", bound=Callable[..., Any])
 
 
-def _on_interrupt(signum: int, frame: Any) -> None:
-    # Remembered as well as raised: a library that swallows the KeyboardInterrupt cannot make a run that
-    # was interrupted publish its output (atomic.check_interrupted runs before every publish).
-    atomic.interrupted.set()
-    raise KeyboardInterrupt
+class _Interrupts:
+    """SIGINT handling of one command: remembered as well as raised, so that a library which swallows the
+    KeyboardInterrupt cannot make an interrupted run publish (atomic.check_interrupted runs before every
+    publish); once the command has finished, a late Ctrl-C is only remembered (the result is complete)."""
+
+    finished = False
+    previous: Any = None
+
+    #: Where raising would only print "Exception ignored in ..." and be swallowed (weakref callbacks,
+    #: finalisers): there the interrupt is remembered and raised at the command's next check point.
+    UNSAFE_FILES = ("weakref.py", "_weakrefset.py")
+    UNSAFE_FUNCTIONS = ("__del__", "_dealloc", "remove", "_remove", "__exit__")
+
+    @classmethod
+    def handler(cls, signum: int, frame: Any) -> None:
+        repeated = atomic.interrupted.is_set()
+        atomic.interrupted.set()
+        if cls.finished:
+            return
+        code = frame.f_code if frame is not None else None
+        unsafe = code is not None and (code.co_filename.endswith(cls.UNSAFE_FILES)
+                                       or code.co_name in cls.UNSAFE_FUNCTIONS)
+        if repeated or not unsafe:
+            raise KeyboardInterrupt
 
 
 def _hdf5_damage(err: BaseException) -> str | None:
@@ -65,14 +84,19 @@ class ErrorReportingGroup(click.Group):
     """
 
     def invoke(self, ctx: click.Context) -> Any:
-        if ctx.parent is None:
+        top = ctx.parent is None
+        if top:
             atomic.published.clear()
             atomic.writing.clear()
             atomic.interrupted.clear()
+            _Interrupts.finished = False
             if threading.current_thread() is threading.main_thread():
-                signal.signal(signal.SIGINT, _on_interrupt)
+                _Interrupts.previous = signal.signal(signal.SIGINT, _Interrupts.handler)
         try:
-            return super().invoke(ctx)
+            result = super().invoke(ctx)
+            if top:
+                _Interrupts.finished = True
+            return result
         except EvprepError as err:
             raise click.ClickException(str(err)) from None
         except (OSError, RuntimeError) as err:
@@ -89,6 +113,16 @@ class ErrorReportingGroup(click.Group):
             else:
                 click.echo("Interrupted; partial output was removed.", err=True)
             ctx.exit(130)
+
+    def main(self, args: Any = None, *rest: Any, **kwargs: Any) -> Any:
+        # A real process (no args given: the console script, python -m evprep) ignores Ctrl-C from here on,
+        # so that an interrupt while the interpreter shuts down cannot turn a finished command into a death
+        # by signal; an embedding caller (CliRunner, a test) gets its own handler back.
+        try:
+            return super().main(args, *rest, **kwargs)
+        finally:
+            if threading.current_thread() is threading.main_thread() and _Interrupts.previous is not None:
+                signal.signal(signal.SIGINT, signal.SIG_IGN if args is None else _Interrupts.previous)
 
 
 class _OneLineParam(click.ParamType):

@@ -20,7 +20,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from evprep import __version__
-from evprep.atomic import atomic_directory
+from evprep.atomic import atomic_directory, check_interrupted
 from evprep.errors import ConfigError, EvprepError, SplitError
 from evprep.events import EventChunk
 from evprep.geo import LOCAL_CRS, PoseTrack, path_length, project_wgs84
@@ -307,6 +307,7 @@ def _write_shards(recs: list[Recording], kept: pd.DataFrame, output: Path, cfg: 
                                  config_hash=cfg.hash(), with_frames=use_frames,
                                  codec=cfg.shard_codec)
             for i in range(sl.start, sl.stop):
+                check_interrupted()
                 rec = recs[int(cols["rec"][i])]
                 if blocks is None or blocks.rec is not rec:
                     blocks = EventBlocks(rec)
