@@ -17,7 +17,9 @@ frame pass does not decode the PNGs a second time.
 from __future__ import annotations
 
 import os
+import struct
 import tempfile
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +37,33 @@ from evprep.errors import FormatError, SourceError
 from evprep.events import EventChunk, rechunk
 from evprep.geo import PoseTrack, sort_unique_times, track_from_wgs84
 from evprep.sources.base import Frame
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def png_intact(data: bytes) -> bool:
+    """Whether a PNG file is whole: its signature, every chunk's CRC, an IEND, and image data that inflates."""
+    if not data.startswith(PNG_SIGNATURE):
+        return False
+    pos, idat = len(PNG_SIGNATURE), zlib.decompressobj()
+    while pos + 12 <= len(data):
+        (length,) = struct.unpack_from(">I", data, pos)
+        kind = data[pos + 4 : pos + 8]
+        body_end = pos + 8 + length
+        if body_end + 4 > len(data):
+            return False
+        (crc,) = struct.unpack_from(">I", data, body_end)
+        if zlib.crc32(data[pos + 4 : body_end]) != crc:
+            return False
+        if kind == b"IDAT":
+            try:
+                idat.decompress(data[pos + 8 : body_end], 1 << 16)
+            except zlib.error:
+                return False
+        if kind == b"IEND":
+            return True
+        pos = body_end + 4
+    return False
 
 
 @dataclass(frozen=True)
@@ -248,7 +277,9 @@ class RobotcarSource:
         if not path.is_file():
             self._counts["images_missing"] = self._counts.get("images_missing", 0) + 1
             return None
-        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        data = path.read_bytes()
+        # Checked first: libpng prints its complaints about a damaged file straight to stderr.
+        raw = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if png_intact(data) else None
         if raw is None:
             self._counts["images_unreadable"] = self._counts.get("images_unreadable", 0) + 1
             return None
