@@ -194,6 +194,8 @@ class BoundedInt(_OneLineParam):
 
 #: Distances in metres: positive and at most the size of the Earth [ours].
 METRES = FiniteFloat(0, 4e7, min_open=True)
+#: Any finite number (the library checks the range, with its own words).
+FINITE = FiniteFloat()
 #: Rates, thresholds, sizes: finite, and bounded far beyond any real setting [ours].
 POSITIVE = FiniteFloat(0, 1e9, min_open=True)
 NON_NEGATIVE = FiniteFloat(0, 1e9)

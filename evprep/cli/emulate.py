@@ -9,8 +9,7 @@ from typing import Any, TypeVar
 import click
 
 from evprep.cli.common import (
-    NON_NEGATIVE,
-    POSITIVE,
+    FINITE,
     SEED,
     compression_option,
     frames_option,
@@ -44,23 +43,23 @@ def emulator_options(f: F) -> F:
     opts = [
         click.option("--dvs-params", type=click.Choice(sorted(PRESETS)),
                      help="v2e preset; flags given explicitly still win over it."),
-        click.option("--pos-thres", type=POSITIVE, default=_DEFAULTS.pos_thres, show_default=True,
+        click.option("--pos-thres", type=FINITE, default=_DEFAULTS.pos_thres, show_default=True,
                      help="ON threshold (ln units)."),
-        click.option("--neg-thres", type=POSITIVE, default=_DEFAULTS.neg_thres, show_default=True,
+        click.option("--neg-thres", type=FINITE, default=_DEFAULTS.neg_thres, show_default=True,
                      help="OFF threshold (ln units)."),
-        click.option("--sigma-thres", type=NON_NEGATIVE, default=_DEFAULTS.sigma_thres, show_default=True,
+        click.option("--sigma-thres", type=FINITE, default=_DEFAULTS.sigma_thres, show_default=True,
                      help="1σ of the frozen per-pixel threshold mismatch (ln units)."),
-        click.option("--cutoff-hz", type=POSITIVE, default=_DEFAULTS.cutoff_hz, show_default=True,
+        click.option("--cutoff-hz", type=FINITE, default=_DEFAULTS.cutoff_hz, show_default=True,
                      help="Photoreceptor 3 dB cutoff at DN 255 (0 = unlimited bandwidth)."),
-        click.option("--leak-rate-hz", type=NON_NEGATIVE, default=_DEFAULTS.leak_rate_hz, show_default=True,
+        click.option("--leak-rate-hz", type=FINITE, default=_DEFAULTS.leak_rate_hz, show_default=True,
                      help="Leak (ON) event rate per pixel."),
-        click.option("--shot-noise-rate-hz", type=NON_NEGATIVE, default=_DEFAULTS.shot_noise_rate_hz, show_default=True,
+        click.option("--shot-noise-rate-hz", type=FINITE, default=_DEFAULTS.shot_noise_rate_hz, show_default=True,
                      help="Shot-noise (ON+OFF) rate per pixel in the darkest regions."),
-        click.option("--refractory-period", type=NON_NEGATIVE, default=_DEFAULTS.refractory_period_s, show_default=True,
+        click.option("--refractory-period", type=FINITE, default=_DEFAULTS.refractory_period_s, show_default=True,
                      help="Refractory period in seconds (0 disables)."),
-        click.option("--leak-jitter-fraction", type=NON_NEGATIVE, default=_DEFAULTS.leak_jitter_fraction,
+        click.option("--leak-jitter-fraction", type=FINITE, default=_DEFAULTS.leak_jitter_fraction,
                      show_default=True, help="Per-frame jitter of the leak rate."),
-        click.option("--noise-rate-cov-decades", type=NON_NEGATIVE, default=_DEFAULTS.noise_rate_cov_decades,
+        click.option("--noise-rate-cov-decades", type=FINITE, default=_DEFAULTS.noise_rate_cov_decades,
                      show_default=True, help="Log-normal spread of the leak rates (decades)."),
         click.option("--photoreceptor-noise", is_flag=True,
                      help="Gaussian photoreceptor noise instead of shot noise (needs shot and cutoff > 0)."),
@@ -71,7 +70,7 @@ def emulator_options(f: F) -> F:
                           "cross-fade) or flow (OpenCV DIS optical flow)."),
         click.option("--upsampling", type=click.IntRange(min=1),
                      help="Fixed number of emulated frames per source frame pair (linear/flow)."),
-        click.option("--timestamp-resolution", type=POSITIVE,
+        click.option("--timestamp-resolution", type=FINITE,
                      help="Seconds; at least ceil(Δt/r) frames per pair (linear default 0.001)."),
         click.option("--max-upsampling", type=click.IntRange(min=1), default=DEFAULT_MAX_UPSAMPLING,
                      show_default=True, help="Cap on the frames per pair (flow maxima are noisy; capped pairs "
@@ -139,7 +138,7 @@ def _output_size(kwargs: dict[str, Any]) -> tuple[int | None, int | None]:
               help="Image folders: a text file with one frame time per line (file-name order).")
 @click.option("--time-unit", type=click.Choice(["s", "ms", "us"]), default="s", show_default=True,
               help="Unit of the --timestamps file.")
-@click.option("--frame-rate", type=POSITIVE, help="Frame k is at k/F seconds (folders; overrides a video's rate).")
+@click.option("--frame-rate", type=FINITE, help="Frame k is at k/F seconds (folders; overrides a video's rate).")
 @click.option("--output-width", type=click.IntRange(min=1), help="Output width (default: the input's).")
 @click.option("--output-height", type=click.IntRange(min=1), help="Output height (default: the input's).")
 @_size_flags

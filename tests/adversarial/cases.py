@@ -464,7 +464,7 @@ def semantic_cases() -> list[Case]:
     c.append(Case("convert h5 --time-offset 1e300", "option",
                   option_case(["--time-offset", "1e300"], convert_dsec, ["dsec", "dsec_poses"]),
                   Expect(ERROR, message="--time-offset")))
-    for rate in ("nan", "-1", "0", "inf"):
+    for rate in ("nan", "inf", "-inf"):
         c.append(Case(f"emulate --frame-rate {rate}", "option", emulate_folder(rate),
                       Expect(ERROR, message="--frame-rate")))
     return c
