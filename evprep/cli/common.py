@@ -192,14 +192,9 @@ class BoundedInt(_OneLineParam):
         return number
 
 
-#: Distances in metres: positive and at most the size of the Earth [ours].
-METRES = FiniteFloat(0, 4e7, min_open=True)
-#: Any finite number (the library checks the range, with its own words).
+#: Any finite number: the library checks the range, in its own words (split's config, the emulator's
+#: parameters), so that an option and the same key in a TOML file get the same message.
 FINITE = FiniteFloat()
-#: Rates, thresholds, sizes: finite, and bounded far beyond any real setting [ours].
-POSITIVE = FiniteFloat(0, 1e9, min_open=True)
-NON_NEGATIVE = FiniteFloat(0, 1e9)
-FRACTION = FiniteFloat(0, 1, min_open=True)
 #: Seeds: numpy's generators take any non-negative integer; bounded to 64 bits to stay portable.
 SEED = BoundedInt(0, 2**63 - 1)
 

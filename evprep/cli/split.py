@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from evprep.cli.common import FRACTION, METRES, NON_NEGATIVE, POSITIVE, SEED, BoundedInt, overwrite_option, quiet_option
+from evprep.cli.common import FINITE, BoundedInt, overwrite_option, quiet_option
 from evprep.errors import ConfigError, ShardError
 
 shard_dir_argument = click.argument("directory", type=click.Path(path_type=Path))
@@ -46,27 +46,27 @@ def echo_shard_dir_info(directory: Path, as_json: bool) -> None:
               help="TOML file with the split settings (top level or a [split] table); flags override it.")
 @click.option("--window", help="Bin window: time:50ms or count:20000.  [default: time:50ms]")
 @click.option("--stride", help="time:…, count:N or distance:…m.  [default: the window]")
-@click.option("--min-events", type=BoundedInt(0), help="Drop bins with fewer events.  [default: 100]")
+@click.option("--min-events", type=BoundedInt(), help="Drop bins with fewer events.  [default: 100]")
 @click.option("--max-gps-gap", help="Longest pose gap a bin centre may fall in (2, 2s, 500ms).  [default: 2s]")
-@click.option("--min-speed", type=NON_NEGATIVE,
+@click.option("--min-speed", type=FINITE,
               help="Drop bins slower than this (m/s; standstill).  [default: 0, keep]")
-@click.option("--cell", type=METRES, help="Cell size of the geographic split (m).  [default: 100]")
-@click.option("--test-fraction", type=FRACTION, help="Fraction of bins in test cells.  [default: 0.2]")
-@click.option("--buffer", type=NON_NEGATIVE, help="Training bins closer than this to a test bin are removed (m, ≥ δ).  "
+@click.option("--cell", type=FINITE, help="Cell size of the geographic split (m).  [default: 100]")
+@click.option("--test-fraction", type=FINITE, help="Fraction of bins in test cells.  [default: 0.2]")
+@click.option("--buffer", type=FINITE, help="Training bins closer than this to a test bin are removed (m, ≥ δ).  "
               "[default: δ]")
 @click.option("--queries", help="random:FRACTION or a glob of recording names whose bins are the queries.  "
               "[default: random:0.25]")
-@click.option("--lambda", "lambda_m", type=METRES, help="Potential positive radius λ (m).  [default: 10]")
-@click.option("--delta", "delta_m", type=METRES, help="Negatives beyond δ (m).  [default: 25]")
-@click.option("--phi", "phi_m", type=METRES, help="Evaluation true-positive radius φ (m).  [default: 20]")
-@click.option("--random-negatives", type=BoundedInt(1),
+@click.option("--lambda", "lambda_m", type=FINITE, help="Potential positive radius λ (m).  [default: 10]")
+@click.option("--delta", "delta_m", type=FINITE, help="Negatives beyond δ (m).  [default: 25]")
+@click.option("--phi", "phi_m", type=FINITE, help="Evaluation true-positive radius φ (m).  [default: 20]")
+@click.option("--random-negatives", type=BoundedInt(),
               help="Negatives sampled per query for mining.  [default: 500]")
-@click.option("--hard-negatives", type=BoundedInt(1),
+@click.option("--hard-negatives", type=BoundedInt(),
               help="Hard negatives per query.  [default: 10]")
-@click.option("--seed", type=SEED, help="Seed of the cell and role choices.  [default: 0]")
-@click.option("--shard-bins", type=BoundedInt(1),
+@click.option("--seed", type=BoundedInt(), help="Seed of the cell and role choices.  [default: 0]")
+@click.option("--shard-bins", type=BoundedInt(),
               help="Bins per shard at most.  [default: 2048]")
-@click.option("--shard-mb", type=POSITIVE, help="Shard size at most (MB, uncompressed).  [default: 512]")
+@click.option("--shard-mb", type=FINITE, help="Shard size at most (MB, uncompressed).  [default: 512]")
 @click.option("--shard-codec", help="HDF5 codec of the shards: none (fastest reads), lzf, gzip-*, blosc-*.  "
               "[default: none]")
 @click.option("--frames/--no-frames", default=None,

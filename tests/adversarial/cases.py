@@ -452,11 +452,18 @@ def semantic_cases() -> list[Case]:
         Case("split TOML shard_bins = -5", "value", split_config(b"shard_bins = -5\n"),
              Expect(ERROR, message="shard_bins and shard_mb must be positive")),
     ]
-    for flag, value in (("--cell", "nan"), ("--cell", "1e300"), ("--test-fraction", "inf"), ("--seed", "-1"),
-                        ("--lambda", "-3"), ("--min-events", "1e3"), ("--shard-mb", "0")):
+    for flag, value, message in (("--cell", "nan", "--cell: 'nan' is not a finite number"),
+                                 ("--test-fraction", "inf", "--test-fraction: 'inf' is not a finite number"),
+                                 ("--test-fraction", "1e300", "test_fraction must be more than 0 and at most 1"),
+                                 ("--seed", "-1", "seed must be 0 or more, got -1"),
+                                 ("--lambda", "-3", "lambda_m must be positive, got -3.0"),
+                                 ("--min-events", "1e3", "--min-events: '1e3' is not an integer"),
+                                 ("--shard-mb", "0", "shard_bins and shard_mb must be positive")):
         c.append(Case(f"split {flag} {value}", "option",
                       option_case([flag, value], split_recordings, ["rec_a", "rec_b"]),
-                      Expect(ERROR, message=flag)))
+                      Expect(ERROR, message=message)))
+    c.append(Case("split --cell 1e300", "option", option_case(["--cell", "1e300"], split_recordings,
+                                                              ["rec_a", "rec_b"])))
     for flag, value in (("--gps-offset", "nan"), ("--gps-offset", "1e300")):
         c.append(Case(f"convert brisbane {flag} {value}", "option",
                       option_case([flag, value], convert_brisbane, ["brisbane_events", "brisbane_nmea"]),
