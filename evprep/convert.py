@@ -4,21 +4,25 @@ from __future__ import annotations
 
 import datetime as dt
 import time
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from tqdm import tqdm
 
+from evprep.atomic import check_interrupted, os_error_message, refuse_output_over_input
 from evprep.codecs import DEFAULT_CODEC
-from evprep.errors import SourceError
-from evprep.events import MonotonicGuard
+from evprep.errors import EvprepError, FormatError, SourceError
+from evprep.events import MAX_SPAN_US, EventChunk, MonotonicGuard, TimeOutlierFilter
 from evprep.geo import path_length
 from evprep.recording import RecordingWriter
 from evprep.sources.base import Source
 from evprep.summary import written_lines
 
+T = TypeVar("T")
 FRAME_BATCH = 32
 HINT_MARGIN_US = 60_000_000
 
@@ -75,9 +79,11 @@ def convert(
     """Stream ``source`` into a recording file at ``output`` (published atomically)."""
     started = time.perf_counter()
     output = Path(output)
+    refuse_output_over_input(output, list(source_files or []))
     # Poses first: they are small, and a source without usable positions should fail before the
     # expensive event pass.
-    track = source.poses()
+    with _reading(source, "poses", source_files):
+        track = source.poses()
     if len(track) < 2:
         raise SourceError("fewer than two valid position fixes; nothing to align the events with",
                           path=source_files[0] if source_files else None)
@@ -88,13 +94,16 @@ def convert(
         # (with a margin, since index times are record times rather than event stamps).
         _check_overlap(track.t, span_hint, where, margin_us=HINT_MARGIN_US, advice=_overlap_advice(source))
     guard = MonotonicGuard()
+    outliers = TimeOutlierFilter()
     with RecordingWriter(
         output, sensor_size=source.sensor_size, source_format=source.name, source_files=source_files,
         codec=codec, overwrite=overwrite,
     ) as writer:
         bar = tqdm(desc=f"events {output.name}", unit="ev", unit_scale=True, disable=not progress, leave=False)
-        for chunk in source.events():
+        for chunk in outliers.stream(_guarded(source.events(), source, "events", source_files)):
+            check_interrupted()
             chunk = guard.apply(chunk)
+            _check_span(writer.time_range, chunk, where)
             writer.add_events(chunk)
             bar.update(len(chunk))
         bar.close()
@@ -107,7 +116,8 @@ def convert(
             fbar = tqdm(desc=f"frames {output.name}", unit="frame", disable=not progress, leave=False)
             batch_t: list[int] = []
             batch_img: list[np.ndarray] = []
-            for frame in source.frames():
+            for frame in _guarded(source.frames(), source, "frames", source_files):
+                check_interrupted()
                 batch_t.append(frame.t)
                 batch_img.append(frame.image)
                 if len(batch_t) == FRAME_BATCH:
@@ -121,11 +131,13 @@ def convert(
                 fbar.update(len(batch_t))
             fbar.close()
         writer.set_poses(track)
-        counts = dict(source.counts())
-        for key, value in guard.counts().items():
+        with _reading(source, "events", source_files):
+            counts = dict(source.counts())
+            description = source.describe()
+        for key, value in [*outliers.counts().items(), *guard.counts().items()]:
             counts[key] = counts.get(key, 0) + value
         writer.add_counts(counts)
-        writer.set_attr("source", source.describe())
+        writer.set_attr("source", description)
         for key, value in (extra_attrs or {}).items():
             writer.set_attr(key, value)
         n_events = writer.n_events
@@ -136,6 +148,69 @@ def convert(
         counts=counts, seconds=time.perf_counter() - started, event_span=span,
         pose_span=(int(track.t[0]), int(track.t[-1])), report_overlap=report_overlap,
     )
+
+
+#: Where each part of a source is read from, by the attribute names the sources use for their files.
+_FILE_ATTRS = {"poses": ("gt_path", "nmea_path", "poses_csv", "path", "data_path", "events_path"),
+               "events": ("data_path", "events_path", "path"), "frames": ("data_path", "events_path", "path")}
+
+
+def _file_of(source: Source, phase: str, source_files: list[Path] | None) -> Path | None:
+    for attr in _FILE_ATTRS[phase]:
+        value = getattr(source, attr, None)
+        if isinstance(value, str | Path):
+            return Path(value)
+    return source_files[0] if source_files else None
+
+
+def _damage_types() -> tuple[type[BaseException], ...]:
+    kinds: list[type[BaseException]] = [OSError, RuntimeError]
+    try:
+        import pyarrow as pa
+
+        kinds.append(pa.ArrowException)
+    except ImportError:  # pragma: no cover - pyarrow is a dependency
+        pass
+    return tuple(kinds)
+
+
+@contextmanager
+def _reading(source: Source, phase: str, source_files: list[Path] | None) -> Iterator[None]:
+    """Damage a reader meets mid-stream (a chunk that does not decompress, HDF5 metadata pointing past the
+    end) becomes a one-line error naming the file; a library error without a file gets the file's name."""
+    try:
+        yield
+    except EvprepError as err:
+        if err.path is not None:
+            raise
+        raise type(err)(err.reason, path=_file_of(source, phase, source_files), where=err.where) from None
+    except _damage_types() as err:
+        if isinstance(err, OSError) and err.errno is not None and os_error_message(err) is not None:
+            raise  # the operating system refusing (a full disk, a read-only folder), not damage
+        first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+        raise FormatError(f"damaged or unreadable data while reading the {phase} ({first})",
+                          path=_file_of(source, phase, source_files)) from None
+
+
+def _guarded(items: Iterable[T], source: Source, phase: str, source_files: list[Path] | None) -> Iterator[T]:
+    it = iter(items)
+    while True:
+        with _reading(source, phase, source_files):
+            try:
+                item = next(it)
+            except StopIteration:
+                return
+        yield item
+
+
+def _check_span(written: tuple[int, int] | None, chunk: EventChunk, where: Path | None) -> None:
+    """Refuse a clock that jumps by more than a recording can last (the ms index would not fit in memory)."""
+    if written is None or not len(chunk) or int(chunk.t[-1]) - written[0] <= MAX_SPAN_US:
+        return
+    raise SourceError(
+        f"event times jump from {_fmt_range(written[0], written[1])} to {_fmt_range(chunk.t[0], chunk.t[-1])}: "
+        f"more than {MAX_SPAN_US // 3_600_000_000} h after the first event; the clock of the recording is "
+        "damaged beyond what isolated-outlier removal repairs", path=where)
 
 
 def _overlap_advice(source: Source) -> str:
@@ -153,8 +228,12 @@ def _check_overlap(pose_t: np.ndarray, span: tuple[int, int], where: Path | None
         )
 
 
+def _fmt_time(t: int) -> str:
+    try:
+        return dt.datetime.fromtimestamp(int(t) / 1e6, tz=dt.UTC).strftime("%Y-%m-%d %H:%M:%S.%f")[:-3]
+    except (OverflowError, OSError, ValueError):  # beyond what a calendar date can show
+        return f"t = {int(t)} µs"
+
+
 def _fmt_range(t0: int, t1: int) -> str:
-    fmt = "%Y-%m-%d %H:%M:%S.%f"
-    a = dt.datetime.fromtimestamp(int(t0) / 1e6, tz=dt.UTC).strftime(fmt)[:-3]
-    b = dt.datetime.fromtimestamp(int(t1) / 1e6, tz=dt.UTC).strftime(fmt)[:-3]
-    return f"{a} to {b} UTC"
+    return f"{_fmt_time(t0)} to {_fmt_time(t1)} UTC"

@@ -27,7 +27,15 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from evprep.atomic import atomic_dir, check_output, write_bytes_atomic, write_text_atomic
+from evprep.atomic import (
+    atomic_directory,
+    check_interrupted,
+    check_output,
+    ensure_free_space,
+    refuse_output_over_input,
+    write_bytes_atomic,
+    write_text_atomic,
+)
 from evprep.errors import ConfigError, FormatError, ShardError
 from evprep.manifest import Role, Split
 from evprep.shards import ShardSet
@@ -150,12 +158,13 @@ def _write_png(path: Path, image: np.ndarray) -> None:
 
 def export_vg(shard_dir: Path, output: Path, *, representation: str = "ef", splits: tuple[str, ...] = tuple(Split),
               overwrite: bool = False, progress: bool = True) -> ExportSummary:
-    """Write the gmberton layout of ``shard_dir`` into ``output`` (built as ``output.partial``, then renamed)."""
+    """Write the gmberton layout of ``shard_dir`` into ``output`` (built aside, swapped in when complete)."""
     if representation not in REPRESENTATIONS:
         raise ConfigError(f"unknown representation {representation!r}; choose one of {', '.join(REPRESENTATIONS)}")
     output = Path(output)
+    refuse_output_over_input(output, [Path(shard_dir)])
     check_output(output, overwrite)
-    with ShardSet(shard_dir, verify=False) as shards:
+    with ShardSet(shard_dir, verify=True) as shards:  # a damaged shard must not become images
         if representation == "frames" and not shards.has_frames:
             raise ShardError("the shards have no intensity frames", path=shard_dir, fix="export_frames")
         rows = np.flatnonzero(shards.bins["split"].isin(splits).to_numpy())
@@ -163,7 +172,7 @@ def export_vg(shard_dir: Path, output: Path, *, representation: str = "ef", spli
             raise ShardError(f"no bins in the {' or '.join(splits)} split", path=shard_dir)
         summary = ExportSummary(output, representation)
         # An interrupted export leaves nothing behind: the folder is built aside and swapped in at the end.
-        with atomic_dir(output, overwrite=overwrite) as partial:
+        with atomic_directory(output) as partial:
             names = _export_images(shards, rows, partial, representation, summary, progress)
             info = {"format": "evprep.export.vg", "source": str(Path(shard_dir).resolve()), "representation":
                     representation, "crs": shards.crs, "sensor_size": list(shards.sensor_size),
@@ -185,7 +194,10 @@ def _export_images(shards: ShardSet, rows: np.ndarray, partial: Path, representa
         name = vg_name(easting=float(b["easting"]), northing=float(b["northing"]), crs=shards.crs,
                        lat=float(b["lat"]), lon=float(b["lon"]), pano_id=f"{b['recording']}-{int(b['id'])}",
                        timestamp=int(b["t_start"]), note=str(b["recording"]))
-        _write_png(directory / name, bin_image(shards, int(row), representation))
+        check_interrupted()
+        image = bin_image(shards, int(row), representation)
+        ensure_free_space(directory, image.nbytes)
+        _write_png(directory / name, image)
         summary.counts.setdefault(split, {}).setdefault(folder, 0)
         summary.counts[split][folder] += 1
         names.append({"id": int(b["id"]), "file": f"images/{split}/{folder}/{name}"})

@@ -31,7 +31,7 @@ import hdf5plugin  # noqa: F401  (registers the Blosc filters for reading)
 import numpy as np
 
 from evprep import __version__
-from evprep.atomic import PartialFileWriter
+from evprep.atomic import PartialFileWriter, ensure_free_space
 from evprep.codecs import CODECS, DEFAULT_CODEC
 from evprep.errors import ConfigError, FormatError, InputError
 from evprep.events import EventChunk, MsIndexBuilder
@@ -40,6 +40,10 @@ from evprep.geo import LOCAL_CRS, PoseTrack
 FORMAT_NAME = "evprep.recording"
 FORMAT_VERSION = 1
 EVENT_CHUNK_ELEMENTS = 1 << 18  # HDF5 chunk of the event datasets: 256 Ki events (≈ 0.5–2 MB per array)
+#: dtype kinds each dataset of a recording may have: i signed, u unsigned, f float, b bool.
+DATASET_KINDS = {"events/x": "iu", "events/y": "iu", "events/t": "iu", "events/p": "iub", "t_offset": "iu",
+                 "ms_to_idx": "iu", "poses/t": "iu", "poses/easting": "fiu", "poses/northing": "fiu"}
+BYTES_PER_EVENT = 13  # x, y 2 + 2, t 8, p 1: the most a block can take on disk (compression only shrinks it)
 
 
 class RecordingWriter(PartialFileWriter):
@@ -63,7 +67,13 @@ class RecordingWriter(PartialFileWriter):
         partial = self._start(Path(path), overwrite)
         self.codec = CODECS[codec]
         self.sensor_size = sensor_size
-        self._h5 = h5py.File(partial, "w")
+        try:
+            ensure_free_space(partial, 0, name=self.path)
+            self._h5 = h5py.File(partial, "w")
+        except BaseException:
+            self._closed = True
+            self.abort()
+            raise
         self._n_events = 0
         self._written = 0
         self._pending: list[EventChunk] = []
@@ -121,6 +131,7 @@ class RecordingWriter(PartialFileWriter):
             return
         block = EventChunk.concatenate(self._pending)
         take = len(block) if final else (len(block) // EVENT_CHUNK_ELEMENTS) * EVENT_CHUNK_ELEMENTS
+        ensure_free_space(self.partial, take * BYTES_PER_EVENT, name=self.path)
         ev = self._h5["events"]
         start = self._written
         for name in ("x", "y", "t", "p"):
@@ -161,6 +172,7 @@ class RecordingWriter(PartialFileWriter):
             grp.create_dataset("t", shape=(0,), maxshape=(None,), dtype="<i8", chunks=(4096,), track_times=False)
         grp = self._h5["frames"]
         m = len(t)
+        ensure_free_space(self.partial, m * (width * height + 8), name=self.path)
         grp["image"].resize((self._n_frames + m, height, width))
         grp["image"][self._n_frames :] = images.astype(np.uint8, copy=False)
         grp["t"].resize((self._n_frames + m,))
@@ -193,9 +205,11 @@ class RecordingWriter(PartialFileWriter):
         if not self._has_poses:
             raise ValueError("a recording needs poses before commit")
         self._flush_events(final=True)
+        ms_index = self._ms.finish()
+        ensure_free_space(self.partial, ms_index.nbytes, name=self.path)
         t_rel_offset = self._t_offset if self._t_offset is not None else 0
         self._h5.create_dataset("t_offset", data=np.int64(t_rel_offset), track_times=False)
-        self._h5.create_dataset("ms_to_idx", data=self._ms.finish(), track_times=False)
+        self._h5.create_dataset("ms_to_idx", data=ms_index, track_times=False)
         self._h5.attrs["counts"] = json.dumps(self._counts, sort_keys=True)
         return self._publish()
 
@@ -222,14 +236,18 @@ class Recording:
         except Exception:
             self._h5.close()
             raise
-        self.t_offset = int(self._h5["t_offset"][()])
+        self.t_offset = int(np.asarray(self._get("t_offset", ())).reshape(-1)[0])
         self._ms_to_idx: np.ndarray | None = None
 
     def _check_layout(self) -> None:
         fmt = self._h5.attrs.get("format")
         if fmt != FORMAT_NAME:
             raise FormatError(f"not an evprep recording (attribute format is {fmt!r})", path=self.path)
-        version = int(self._h5.attrs.get("format_version", -1))
+        try:
+            version = int(self._h5.attrs.get("format_version", -1))
+        except (TypeError, ValueError):
+            raise FormatError(f"attribute format_version is {self._h5.attrs.get('format_version')!r}, expected an "
+                              "integer", path=self.path) from None
         if version > FORMAT_VERSION:
             raise FormatError(
                 f"recording format version {version} is newer than this evprep ({FORMAT_VERSION}); upgrade evprep",
@@ -238,6 +256,40 @@ class Recording:
         missing = [name for name in self.REQUIRED if name not in self._h5]
         if missing:
             raise FormatError(f"missing datasets {', '.join(missing)}", path=self.path)
+        self._check_dtypes()
+
+    def _check_dtypes(self) -> None:
+        """Every dataset a reader relies on is a dataset of numbers of the right kind and length."""
+        for name, kinds in DATASET_KINDS.items():
+            obj = self._h5[name]
+            if not isinstance(obj, h5py.Dataset):
+                raise FormatError("is a group, expected a dataset", path=self.path, where=name)
+            if obj.dtype.kind not in kinds:
+                raise FormatError(f"has dtype {obj.dtype}, expected {'integers' if 'f' not in kinds else 'numbers'}",
+                                  path=self.path, where=name)
+            if name == "t_offset" and obj.shape not in ((), (1,)):
+                raise FormatError(f"has shape {obj.shape}, expected a scalar", path=self.path, where=name)
+            if name != "t_offset" and obj.ndim != 1:
+                raise FormatError(f"has shape {obj.shape}, expected one dimension", path=self.path, where=name)
+        n = {f: self._h5[f"events/{f}"].shape[0] for f in "xytp"}
+        if len(set(n.values())) != 1:
+            raise FormatError("events/x, y, t, p differ in length (" + ", ".join(f"{k} {v}" for k, v in n.items())
+                              + ")", path=self.path)
+        poses = {f: self._h5[f"poses/{f}"].shape[0] for f in ("t", "easting", "northing")}
+        if len(set(poses.values())) != 1:
+            raise FormatError("poses/t, easting, northing differ in length", path=self.path)
+        sensor = [self._h5.attrs.get(k) for k in ("sensor_width", "sensor_height")]
+        if not all(isinstance(v, int | np.integer) and 0 < int(v) <= 1 << 16 for v in sensor):
+            raise FormatError(f"sensor_width/sensor_height attributes are {sensor}, expected positive integers",
+                              path=self.path)
+
+    def _get(self, name: str, selection: Any = slice(None)) -> np.ndarray:
+        """A dataset read; damage met here (a chunk that does not decompress) is a one-line error."""
+        try:
+            return self._h5[name][selection]
+        except (OSError, RuntimeError, KeyError) as err:
+            first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+            raise FormatError(f"cannot read ({first}); the file is damaged", path=self.path, where=name) from None
 
     # -- metadata ---------------------------------------------------------------------------------
     @property
@@ -262,7 +314,17 @@ class Recording:
 
     @property
     def counts(self) -> dict[str, int]:
-        return json.loads(self._h5.attrs.get("counts", "{}"))
+        return self.json_attr("counts", {})
+
+    def json_attr(self, name: str, default: Any) -> Any:
+        """A JSON-valued root attribute (``counts``, ``source_files``, ``source``); damage is a one-line error."""
+        raw = self._h5.attrs.get(name)
+        if raw is None:
+            return default
+        try:
+            return json.loads(raw)
+        except (json.JSONDecodeError, TypeError, UnicodeDecodeError):
+            raise FormatError("is not valid JSON", path=self.path, where=f"attribute {name}") from None
 
     @property
     def n_events(self) -> int:
@@ -275,7 +337,7 @@ class Recording:
     @property
     def ms_to_idx(self) -> np.ndarray:
         if self._ms_to_idx is None:
-            self._ms_to_idx = self._h5["ms_to_idx"][:]
+            self._ms_to_idx = self._get("ms_to_idx")
         return self._ms_to_idx
 
     def time_range(self) -> tuple[int, int]:
@@ -283,13 +345,14 @@ class Recording:
         n = self.n_events
         if n == 0:
             return self.t_offset, self.t_offset
-        t = self._h5["events/t"]
-        return self.t_offset + int(t[0]), self.t_offset + int(t[n - 1])
+        first, last = self._get("events/t", slice(0, 1)), self._get("events/t", slice(n - 1, n))
+        return self.t_offset + int(first[0]), self.t_offset + int(last[0])
 
     # -- events -----------------------------------------------------------------------------------
     def _read(self, lo: int, hi: int) -> EventChunk:
-        ev = self._h5["events"]
-        return EventChunk(ev["x"][lo:hi], ev["y"][lo:hi], ev["t"][lo:hi] + self.t_offset, ev["p"][lo:hi])
+        sel = slice(lo, hi)
+        return EventChunk(self._get("events/x", sel), self._get("events/y", sel),
+                          self._get("events/t", sel) + self.t_offset, self._get("events/p", sel))
 
     def index_range(self, t_start: int, t_end: int) -> tuple[int, int]:
         """Event indices [lo, hi) of events with absolute ``t_start <= t < t_end`` (via ms_to_idx)."""
@@ -301,7 +364,7 @@ class Recording:
         ms0 = min(max(rel0 // 1000, 0), n_ms - 1)
         ms1 = min(max(-(-rel1 // 1000), 0), n_ms - 1)
         lo_guess, hi_guess = int(ms[ms0]), int(ms[ms1])
-        t = self._h5["events/t"][lo_guess:hi_guess]
+        t = self._get("events/t", slice(lo_guess, hi_guess))
         lo = lo_guess + int(np.searchsorted(t, rel0, side="left"))
         hi = lo_guess + int(np.searchsorted(t, rel1, side="left"))
         return lo, hi
@@ -324,24 +387,24 @@ class Recording:
         n = grp["t"].shape[0]
 
         def get(name: str) -> np.ndarray:
-            return grp[name][:] if name in grp else np.full(n, np.nan)
+            return self._get(f"poses/{name}") if name in grp else np.full(n, np.nan)
 
         return PoseTrack(
-            t=grp["t"][:], easting=grp["easting"][:], northing=grp["northing"][:], lat=get("lat"),
+            t=get("t"), easting=get("easting"), northing=get("northing"), lat=get("lat"),
             lon=get("lon"), alt=get("alt"), crs=self.crs,
         )
 
     def frame_times(self) -> np.ndarray:
-        return self._h5["frames/t"][:] if "frames" in self._h5 else np.empty(0, np.int64)
+        return self._get("frames/t") if "frames" in self._h5 else np.empty(0, np.int64)
 
     def frame(self, index: int) -> np.ndarray:
-        return self._h5["frames/image"][index]
+        return self._get("frames/image", index)
 
     def iter_frames(self, batch: int = 64) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         """Yields (t, images) batches."""
         for lo in range(0, self.n_frames, batch):
             hi = min(lo + batch, self.n_frames)
-            yield self._h5["frames/t"][lo:hi], self._h5["frames/image"][lo:hi]
+            yield self._get("frames/t", slice(lo, hi)), self._get("frames/image", slice(lo, hi))
 
     # -- lifecycle --------------------------------------------------------------------------------
     def close(self) -> None:

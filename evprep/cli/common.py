@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import math
+import signal
+import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
 import click
 
+from evprep import atomic
 from evprep.codecs import CODECS, DEFAULT_CODEC
 from evprep.errors import EvprepError, InputError
 
@@ -41,17 +45,185 @@ def error_line(err: EvprepError) -> str:
     return str(err) + ADVICE.get(err.fix or "", "")
 
 
+class _Interrupts:
+    """SIGINT handling of one command: remembered as well as raised, so that a library which swallows the
+    KeyboardInterrupt cannot make an interrupted run publish (atomic.check_interrupted runs before every
+    publish); once the command has finished, a late Ctrl-C is only remembered (the result is complete)."""
+
+    finished = False
+    previous: Any = None
+
+    #: Where raising would only print "Exception ignored in ..." and be swallowed (weakref callbacks,
+    #: finalisers): there the interrupt is remembered and raised at the command's next check point.
+    UNSAFE_FILES = ("weakref.py", "_weakrefset.py")
+    UNSAFE_FUNCTIONS = ("__del__", "_dealloc", "remove", "_remove", "__exit__")
+
+    @classmethod
+    def handler(cls, signum: int, frame: Any) -> None:
+        repeated = atomic.interrupted.is_set()
+        atomic.interrupted.set()
+        if cls.finished:
+            return
+        code = frame.f_code if frame is not None else None
+        unsafe = code is not None and (code.co_filename.endswith(cls.UNSAFE_FILES)
+                                       or code.co_name in cls.UNSAFE_FUNCTIONS)
+        if repeated or not unsafe:
+            raise KeyboardInterrupt
+
+
+def _hdf5_damage(err: BaseException) -> str | None:
+    """The last line of defence for HDF5 damage met outside a reader's own checks (metadata pointing past
+    the end of the file, a chunk that does not decompress): h5py raises OSError or RuntimeError without a
+    file name, so the name is taken from the h5py object the failing call was made on."""
+    if not isinstance(err, OSError | RuntimeError) or (isinstance(err, OSError) and err.errno is not None):
+        return None
+    tb = err.__traceback__
+    filename = reader_file = None
+    from_h5py = False
+    while tb is not None:
+        frame = tb.tb_frame
+        module = frame.f_globals.get("__name__", "")
+        if module.startswith("evprep"):  # the innermost evprep reader that names its file
+            owner = frame.f_locals.get("self")
+            named = getattr(owner, "path", None) if owner is not None else frame.f_locals.get("path")
+            reader_file = str(named) if isinstance(named, str | Path) else reader_file
+        if module.startswith("h5py"):
+            from_h5py = True
+            owner = frame.f_locals.get("self")
+            try:
+                name = owner.file.filename if owner is not None else None
+            except Exception:  # a damaged object may not even know its file
+                name = None
+            filename = filename or (name if isinstance(name, str) else None)
+        tb = tb.tb_next
+    if not from_h5py:
+        return None
+    first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+    filename = filename or reader_file
+    return f"{filename + ': ' if filename else ''}damaged HDF5 file ({first})"
+
+
 class ErrorReportingGroup(click.Group):
-    """A click group that prints library errors as one ``Error: ...`` line and exits with status 1."""
+    """A click group that prints library errors as one ``Error: ...`` line and exits with status 1.
+
+    Operating-system failures a user causes (a full disk, a read-only folder) are library errors too;
+    an interrupt exits with status 130 and says whether anything was published before it came.
+    """
 
     def invoke(self, ctx: click.Context) -> Any:
+        top = ctx.parent is None
+        if top:
+            atomic.published.clear()
+            atomic.writing.clear()
+            atomic.interrupted.clear()
+            _Interrupts.finished = False
+            if threading.current_thread() is threading.main_thread():
+                _Interrupts.previous = signal.signal(signal.SIGINT, _Interrupts.handler)
         try:
-            return super().invoke(ctx)
+            result = super().invoke(ctx)
+            if top:
+                _Interrupts.finished = True
+            return result
         except EvprepError as err:
             raise click.ClickException(error_line(err)) from None
+        except (OSError, RuntimeError) as err:
+            mapped = atomic.os_error_message(err) if isinstance(err, OSError) else None
+            if mapped is not None:
+                raise click.ClickException(error_line(mapped)) from None
+            damage = _hdf5_damage(err)
+            if damage is None:
+                raise
+            raise click.ClickException(damage) from None
         except KeyboardInterrupt:
-            click.echo("Interrupted; partial output was removed.", err=True)
+            if atomic.published:
+                click.echo(f"Interrupted after {atomic.published[-1]} was complete; it is kept.", err=True)
+            else:
+                click.echo("Interrupted; partial output was removed.", err=True)
             ctx.exit(130)
+
+    def main(self, args: Any = None, *rest: Any, **kwargs: Any) -> Any:
+        # A real process (no args given: the console script, python -m evprep) ignores Ctrl-C from here on,
+        # so that an interrupt while the interpreter shuts down cannot turn a finished command into a death
+        # by signal; an embedding caller (CliRunner, a test) gets its own handler back.
+        try:
+            return super().main(args, *rest, **kwargs)
+        finally:
+            if threading.current_thread() is threading.main_thread() and _Interrupts.previous is not None:
+                signal.signal(signal.SIGINT, signal.SIG_IGN if args is None else _Interrupts.previous)
+
+
+class _OneLineParam(click.ParamType):
+    """A parameter type whose refusals are one ``Error: --option: what`` line with exit status 1 (a bad
+    value, unlike a misspelt option, needs no usage text)."""
+
+    def fail(self, message: str, param: click.Parameter | None = None, ctx: click.Context | None = None) -> Any:
+        name = (param.opts[0] if param is not None and param.opts else None) or (param.name if param else None)
+        raise click.ClickException(f"{name}: {message}" if name else message)
+
+
+class FiniteFloat(_OneLineParam):
+    """A float option that must be finite and inside ``[min, max]`` (open ends with ``min_open``/``max_open``).
+
+    click's own ``float`` accepts ``nan``, ``inf`` and ``1e300``, which then flow into the library as if they
+    were settings; here they are refused where they are parsed, with the option's name.
+    """
+
+    name = "number"
+
+    def __init__(self, min: float | None = None, max: float | None = None, *, min_open: bool = False,
+                 max_open: bool = False) -> None:
+        self.min, self.max, self.min_open, self.max_open = min, max, min_open, max_open
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> float:
+        if isinstance(value, float):
+            number = value
+        else:
+            try:
+                number = float(value)
+            except (TypeError, ValueError):
+                self.fail(f"{value!r} is not a number", param, ctx)
+        if not math.isfinite(number):
+            self.fail(f"{value!r} is not a finite number", param, ctx)
+        low_bad = self.min is not None and (number <= self.min if self.min_open else number < self.min)
+        high_bad = self.max is not None and (number >= self.max if self.max_open else number > self.max)
+        if low_bad or high_bad:
+            self.fail(f"{value} is not in {self._range()}", param, ctx)
+        return number
+
+    def _range(self) -> str:
+        low = "(-inf" if self.min is None else ("(" if self.min_open else "[") + f"{self.min:g}"
+        high = "inf)" if self.max is None else f"{self.max:g}" + (")" if self.max_open else "]")
+        return f"{low}, {high}"
+
+
+class BoundedInt(_OneLineParam):
+    """An integer option inside ``[min, max]`` (``1e3`` or ``2.5`` are not integers)."""
+
+    name = "integer"
+
+    def __init__(self, min: int | None = None, max: int | None = None) -> None:
+        self.min, self.max = min, max
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            number = value
+        else:
+            try:
+                number = int(str(value).strip(), 10)
+            except ValueError:
+                self.fail(f"{value!r} is not an integer", param, ctx)
+        if (self.min is not None and number < self.min) or (self.max is not None and number > self.max):
+            low = "-inf" if self.min is None else str(self.min)
+            high = "inf" if self.max is None else str(self.max)
+            self.fail(f"{number} is not in [{low}, {high}]", param, ctx)
+        return number
+
+
+#: Any finite number: the library checks the range, in its own words (split's config, the emulator's
+#: parameters), so that an option and the same key in a TOML file get the same message.
+FINITE = FiniteFloat()
+#: Seeds: numpy's generators take any non-negative integer; bounded to 64 bits to stay portable.
+SEED = BoundedInt(0, 2**63 - 1)
 
 
 def output_option(help_text: str = "Output file.") -> Callable[[F], F]:

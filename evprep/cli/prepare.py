@@ -9,7 +9,7 @@ import click
 from tqdm import tqdm
 
 from evprep.cli.common import quiet_option
-from evprep.errors import EvprepError
+from evprep.errors import ConfigError, SourceError
 
 
 @click.command("prepare")
@@ -42,7 +42,7 @@ def prepare_cmd(dataset: str, root: Path, output: Path, config_file: Path | None
 
     cluster = ClusterOptions(scheduler=scheduler, workers=workers, threads_per_worker=threads_per_worker)
     if no_split and split_anyway:
-        raise EvprepError("--no-split and --split-anyway contradict each other; give one")
+        raise ConfigError("--no-split and --split-anyway contradict each other; give one")
     config = config_file or default_config(dataset)
     options = load_prepare_options(config, dataset)
     jobs = discover(dataset, root, options, only)
@@ -61,5 +61,5 @@ def prepare_cmd(dataset: str, root: Path, output: Path, config_file: Path | None
         click.echo(line)
     if not summary.ok:
         failed = [r.name for r in summary.failed]
-        raise EvprepError(f"{len(failed)} of {len(jobs)} recordings failed: {', '.join(failed)}"
+        raise SourceError(f"{len(failed)} of {len(jobs)} recordings failed: {', '.join(failed)}"
                           + (f"; {len(summary.cancelled)} not run" if summary.cancelled else ""))

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from evprep.codecs import CODECS
-from evprep.errors import ConfigError, EvprepError
+from evprep.errors import ConfigError, FormatError, InputError
 
 DATASETS = ("mvsec", "ddd17", "robotcar", "brisbane", "catalog")
 KINDS = ("mvsec", "ddd17", "robotcar", "brisbane", "h5")
@@ -147,19 +147,19 @@ def discover(dataset: str, root: Path, options: dict[str, Any] | None = None,
     root = Path(root).resolve()  # workers may run in another folder
     if dataset == "catalog":
         if not root.is_file():
-            raise EvprepError("no such catalog file (a TOML file listing the recordings)", path=root)
+            raise InputError("no such catalog file (a TOML file listing the recordings)", path=root)
         jobs = read_catalog(root, options or {})
     else:
         if not root.is_dir():
-            raise EvprepError("no such dataset folder", path=root)
+            raise InputError("no such dataset folder", path=root)
         finder = {"mvsec": find_mvsec, "ddd17": find_ddd17, "robotcar": find_robotcar, "brisbane": find_brisbane}
         jobs = [RecordingJob(j.name, j.kind, j.inputs, dict(options or {})) for j in finder[dataset](root)]
     if only:
         jobs = [j for j in jobs if any(fnmatch.fnmatchcase(j.name, pattern) for pattern in only)]
         if not jobs:
-            raise EvprepError(f"no recording matches --only {' '.join(only)}", path=root)
+            raise ConfigError(f"no recording matches --only {' '.join(only)}", path=root)
     if not jobs:
-        raise EvprepError(f"no {dataset} recordings found ({WHAT_IS_FOUND[dataset]})", path=root)
+        raise InputError(f"no {dataset} recordings found ({WHAT_IS_FOUND[dataset]})", path=root)
     _check_unique(jobs, root)
     for job in jobs:
         _check_inputs(job)
@@ -181,9 +181,9 @@ def _check_inputs(job: RecordingJob) -> None:
         if path.exists():
             continue
         if job.kind == "mvsec" and role == "gt":
-            raise EvprepError(f"no {path.name} beside it: MVSEC sequences come as <seq>_data + <seq>_gt pairs",
+            raise InputError(f"no {path.name} beside it: MVSEC sequences come as <seq>_data + <seq>_gt pairs",
                               path=job.inputs["data"])
-        raise EvprepError(f"no such {'folder' if role == 'traversal' else 'file'} (the {role} of recording "
+        raise InputError(f"no such {'folder' if role == 'traversal' else 'file'} (the {role} of recording "
                           f"{job.name!r})", path=path)
 
 
@@ -191,7 +191,7 @@ def _check_unique(jobs: list[RecordingJob], root: Path) -> None:
     seen: dict[str, RecordingJob] = {}
     for job in jobs:
         if job.name in seen:
-            raise EvprepError(f"two recordings would both be named {job.name!r} ({seen[job.name].main_input} and "
+            raise ConfigError(f"two recordings would both be named {job.name!r} ({seen[job.name].main_input} and "
                               f"{job.main_input}); recordings are identified by name", path=root)
         seen[job.name] = job
 
@@ -254,12 +254,12 @@ def _robotcar_from_conditions(root: Path, conditions: Path) -> list[RecordingJob
             continue
         parts = [p.strip() for p in line.split(",")]
         if len(parts) != 2 or not all(parts):
-            raise EvprepError(f"expected '<traversal folder>,<condition>', got {line!r}", path=conditions,
+            raise FormatError(f"expected '<traversal folder>,<condition>', got {line!r}", path=conditions,
                               where=f"line {number}")
         traversal, condition = parts
         folder = root / traversal
         if not folder.is_dir():
-            raise EvprepError(f"traversal folder {traversal!r} does not exist in {root}", path=conditions,
+            raise InputError(f"traversal folder {traversal!r} does not exist in {root}", path=conditions,
                               where=f"line {number}")
         jobs.append(RecordingJob(f"{condition}-{traversal}", "robotcar", {"traversal": str(folder)}))
     return jobs
@@ -287,7 +287,7 @@ def find_brisbane(root: Path) -> list[RecordingJob]:
         if len(matches) != 1:
             listed = ", ".join(m.name for m in matches)
             what = f"{len(matches)} .nmea files ({listed})" if matches else "no .nmea file"
-            raise EvprepError(f"{what} for this event file: expected one with the same name or traverse", path=path)
+            raise InputError(f"{what} for this event file: expected one with the same name or traverse", path=path)
         name = traverse or path.stem
         if name in by_name and path.suffix == ".bag":
             continue  # the denoised parquet of a traverse is preferred to its bag

@@ -13,7 +13,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from evprep.errors import EvprepError
+from evprep.errors import InputError
 from evprep.manifest import sha256_file
 
 
@@ -23,7 +23,7 @@ def fingerprint(path: Path, *, with_hash: bool = False) -> dict[str, Any]:
             return _folder(path, with_hash)
         st = path.stat()
     except FileNotFoundError:
-        raise EvprepError("no such file or folder", path=path) from None
+        raise InputError("no such file or folder", path=path) from None
     out: dict[str, Any] = {"size": st.st_size, "mtime_ns": st.st_mtime_ns}
     if with_hash:
         out["sha256"] = sha256_file(path)

@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from evprep import __version__
 from evprep.atomic import write_text_atomic
-from evprep.errors import ConfigError, EvprepError
+from evprep.errors import ConfigError, FormatError, OutputError
 from evprep.manifest import MANIFEST_NAME
 from evprep.prepare.discover import RecordingJob
 from evprep.prepare.fingerprint import fingerprint
@@ -114,9 +114,9 @@ def read_state(out: Path) -> dict[str, Any]:
     try:
         state = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise EvprepError(f"not a valid prepare ledger ({err}); delete it to start over", path=path) from None
+        raise FormatError(f"not a valid prepare ledger ({err}); delete it to start over", path=path) from None
     if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
-        raise EvprepError(f"not an evprep prepare ledger (format {STATE_FORMAT!r} expected)", path=path)
+        raise FormatError(f"not an evprep prepare ledger (format {STATE_FORMAT!r} expected)", path=path)
     state.setdefault("recordings", {})
     state.setdefault("failed", {})
     return state
@@ -159,7 +159,7 @@ def dask_client(options: ClusterOptions, recordings: int, log: Callable[[str], N
         try:
             client = Client(options.scheduler, timeout="20s")
         except (OSError, TimeoutError) as err:
-            raise EvprepError(f"cannot reach the Dask scheduler: {' '.join(str(err).split())}",
+            raise ConfigError(f"cannot reach the Dask scheduler: {' '.join(str(err).split())}",
                               path=options.scheduler) from None
         try:
             n = len(client.scheduler_info().get("workers", {}))
@@ -205,7 +205,7 @@ def prepare(
     """
     out = Path(out).resolve()  # workers may run in another folder, or on another machine
     if out.exists() and not out.is_dir():
-        raise EvprepError("exists and is not a folder", path=out)
+        raise OutputError("exists and is not a folder", path=out)
     rec_dir = out / RECORDINGS_DIR
     rec_dir.mkdir(parents=True, exist_ok=True)
     state = read_state(out)

@@ -20,14 +20,15 @@ import h5py
 import numpy as np
 
 from evprep.errors import EvprepError, FormatError, SourceError
-from evprep.events import EventChunk
+from evprep.events import EventChunk, checked_chunk
 from evprep.geo import PoseTrack, sort_unique_times, track_from_local
 from evprep.sources.base import Frame, SourceBase, open_h5, sniff_format
 from evprep.sources.rosbag import (
     EventArrayStream,
     available_topics,
+    bag_messages,
     check_topic_type,
-    deserialize,
+    deserialize_or_none,
     image_frames,
     navsatfix_track,
     open_bag,
@@ -132,7 +133,7 @@ class MvsecBagSource(SourceBase):
             if conns:
                 check_topic_type(conns, path, self.topics.pose, POSE_STAMPED)
                 self._position_topic = self.topics.pose
-                return self._pose_track(bag, conns)
+                return self._pose_track(path, bag, conns)
         where = self.gt_path or self.data_path
         bag = self._gt or self._data
         raise SourceError(
@@ -143,10 +144,13 @@ class MvsecBagSource(SourceBase):
     def _gps_track(self, path: Path, bag: Any, conns: list[Any]) -> PoseTrack:
         return navsatfix_track(bag, conns, path, self.topics.gps, self._counts)
 
-    def _pose_track(self, bag: Any, conns: list[Any]) -> PoseTrack:
+    def _pose_track(self, path: Path, bag: Any, conns: list[Any]) -> PoseTrack:
         t, x, y, z = [], [], [], []
-        for _conn, t_ns, raw in bag.messages(connections=conns):
-            msg = deserialize(raw, POSE_STAMPED)
+        for _conn, t_ns, raw in bag_messages(bag, conns, path, self.topics.pose):
+            msg = deserialize_or_none(raw, POSE_STAMPED)
+            if msg is None:
+                self._counts["poses_damaged"] = self._counts.get("poses_damaged", 0) + 1
+                continue
             p = msg.pose.position
             if not (math.isfinite(p.x) and math.isfinite(p.y)):
                 self._counts["poses_invalid"] = self._counts.get("poses_invalid", 0) + 1
@@ -202,22 +206,20 @@ class MvsecHdf5Source(SourceBase):
             found = _list_datasets(self._h5)
             raise SourceError(f"no dataset {self._events_key}; the file has: {found}", path=data)
         ds = self._h5[self._events_key]
+        if not isinstance(ds, h5py.Dataset) or ds.dtype.kind not in "iuf":
+            what = "a group" if not isinstance(ds, h5py.Dataset) else f"dtype {ds.dtype}"
+            raise FormatError(f"{self._events_key} has {what}, expected an (N, 4) array of numbers", path=data)
         if ds.ndim != 2 or ds.shape[1] != 4:
             raise FormatError(f"{self._events_key} has shape {ds.shape}, expected (N, 4) [x, y, t, p]", path=data)
 
     def events(self, chunk: int = 1_000_000) -> Iterator[EventChunk]:
         ds = self._h5[self._events_key]
-        width, height = SENSOR_SIZE
-        bad = 0
+        checks: dict[str, int] = {"events_out_of_bounds": 0}
         for lo in range(0, ds.shape[0], chunk):
             block = ds[lo : lo + chunk]
-            x, y, t_s, p = block[:, 0], block[:, 1], block[:, 2], block[:, 3]
-            ok = (x >= 0) & (x < width) & (y >= 0) & (y < height) & np.isfinite(t_s)
-            if not ok.all():
-                bad += int((~ok).sum())
-                x, y, t_s, p = x[ok], y[ok], t_s[ok], p[ok]
-            yield EventChunk.from_arrays(x, y, np.rint(t_s * 1e6), p > 0)
-        self._counts["events_out_of_bounds"] = bad
+            yield checked_chunk(block[:, 0], block[:, 1], block[:, 2], block[:, 3], SENSOR_SIZE, checks,
+                                t_scale=1e6)
+        self._counts.update(checks)
 
     def poses(self) -> PoseTrack:
         if self.gt_path is None:

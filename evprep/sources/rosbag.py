@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from evprep.errors import FormatError, SourceError
-from evprep.events import EventChunk, MonotonicGuard
+from evprep.events import EventChunk, MonotonicGuard, TimeOutlierFilter
 from evprep.geo import PoseTrack, sort_unique_times, track_from_wgs84
 from evprep.sources.rosmsgs import EVENT_ARRAY, EVENT_ARRAY_MD5, NAVSATFIX, ros1_name, ros2_typestore, typestore
 
@@ -32,8 +32,9 @@ def open_bag(path: Path) -> Any:
     reader = Reader(path)
     try:
         reader.open()
-    except ReaderError as err:
-        reason = str(err).rstrip(".")
+    except (ReaderError, AssertionError, struct.error, ValueError, KeyError, IndexError, UnicodeDecodeError) as err:
+        # rosbags checks some of its index with assert: damage there is a damaged bag, not a bug here.
+        reason = str(err).rstrip(".") or type(err).__name__
         if "magic" in reason.lower() or "empty" in reason.lower():
             raise FormatError("not a ROS1 bag (no '#ROSBAG V2.0' header)", path=path) from err
         raise FormatError(f"{_damage_reason(path, reason)}; an interrupted recording can be repaired with "
@@ -56,6 +57,29 @@ def _damage_reason(path: Path, rosbags_reason: str) -> str:
                     f"but the file ends at byte {size:,}")
         return f"damaged ROS bag: the index at byte {index_pos:,} cannot be read ({rosbags_reason})"
     return f"damaged ROS bag: no readable bag header ({rosbags_reason})"
+
+
+def bag_messages(reader: Any, conns: list[Any], path: Path, topic: str) -> Iterator[tuple[Any, int, Any]]:
+    """``reader.messages(connections=conns)`` with damage inside the bag (a chunk that does not decompress,
+    an index that disagrees with its records) as a one-line :class:`FormatError` naming the message."""
+    from rosbags.rosbag1 import ReaderError
+
+    index = 0
+    it = iter(reader.messages(connections=conns))
+    while True:
+        try:
+            item = next(it)
+        except StopIteration:
+            return
+        except (ReaderError, AssertionError, struct.error, ValueError, KeyError, IndexError, OSError, EOFError,
+                UnicodeDecodeError) as err:
+            if isinstance(err, OSError) and err.errno is not None:
+                raise  # a real I/O failure (the disk), not damage in the bag
+            reason = str(err).strip().rstrip(".") or type(err).__name__
+            raise FormatError(f"damaged ROS bag after message {index} ({reason}); try 'rosbag reindex' or a "
+                              "fresh copy", path=path, where=f"topic {topic}") from None
+        index += 1
+        yield item
 
 
 def topic_connections(reader: Any, topic: str) -> list[Any]:
@@ -134,7 +158,8 @@ class EventArrayStream:
     """Streams the events of one ``dvs_msgs/EventArray`` topic in bounded chunks, counting damage.
 
     Damaged messages (byte count disagreeing with the declared event count) are skipped and counted;
-    events outside the sensor are dropped and counted. Time order is enforced per message with
+    events outside the sensor are dropped and counted; isolated events stamped far from their neighbours
+    are removed by :class:`~evprep.events.TimeOutlierFilter` before ordering. Time order is enforced per message with
     :class:`~evprep.events.MonotonicGuard` (a message's own events are sorted; events older than the
     newest event already emitted are dropped), checked on whole batches so the common, ordered case
     costs one pass.
@@ -155,6 +180,7 @@ class EventArrayStream:
         self.messages_damaged = 0
         self.events_out_of_bounds = 0
         self.guard = MonotonicGuard()
+        self.outliers = TimeOutlierFilter()
 
     def __iter__(self) -> Iterator[EventChunk]:
         return self.chunks()
@@ -162,7 +188,8 @@ class EventArrayStream:
     def chunks(self, chunk: int = 1_000_000) -> Iterator[EventChunk]:
         pending: list[np.ndarray] = []
         pending_n = 0
-        for _conn, _t_ns, raw in self.reader.messages(connections=self.conns):
+        first_message = 0
+        for _conn, _t_ns, raw in bag_messages(self.reader, self.conns, self.path, self.topic):
             self.messages += 1
             try:
                 packed = self.decode(raw)
@@ -173,13 +200,22 @@ class EventArrayStream:
                 pending.append(packed)
                 pending_n += len(packed)
             if pending_n >= chunk:
-                yield self._flush(pending)
+                yield self._flush(pending, first_message)
+                first_message += len(pending)
                 pending, pending_n = [], 0
-        if pending:
-            yield self._flush(pending)
+        out = self._flush(pending, first_message, final=True)
+        if len(out):
+            yield out
 
-    def _flush(self, pending: list[np.ndarray]) -> EventChunk:
-        out = self._ordered(packed_to_chunk(pending), [len(m) for m in pending])
+    def _flush(self, pending: list[np.ndarray], first_message: int, final: bool = False) -> EventChunk:
+        sizes = [len(m) for m in pending]
+        raw = packed_to_chunk(pending) if pending else EventChunk.empty()
+        # Message numbers travel with the events through the outlier filter (it may hold a tail back).
+        ids = np.repeat(np.arange(first_message, first_message + len(sizes), dtype=np.int64), sizes)
+        raw, ids = self.outliers.apply(raw, ids, final=final)
+        assert ids is not None
+        cuts = np.flatnonzero(np.diff(ids)) + 1
+        out = self._ordered(raw, np.diff([0, *cuts.tolist(), len(ids)]).tolist() if len(ids) else [])
         width, height = self.sensor_size
         if out.x.max(initial=0) < width and out.y.max(initial=0) < height:
             return out
@@ -209,6 +245,7 @@ class EventArrayStream:
         return {
             "event_messages_damaged": self.messages_damaged,
             "events_out_of_bounds": self.events_out_of_bounds,
+            **self.outliers.counts(),
             **self.guard.counts(),
         }
 
@@ -221,19 +258,23 @@ def navsatfix_track(reader: Any, conns: list[Any], path: Path, topic: str, count
                     ros2: bool = False, offset_us: int = 0) -> PoseTrack:
     """The valid fixes of a ``sensor_msgs/NavSatFix`` topic as a UTM track (header stamps, µs).
 
-    A fix is valid when its status is at least 0 (STATUS_FIX) and latitude and longitude are finite;
+    A fix is valid when its status is at least 0 (STATUS_FIX) and latitude and longitude are finite and on
+    the globe; a message that does not deserialise is skipped;
     invalid and repeated-time fixes are counted in ``counts``. ``offset_us`` is added to every time.
     """
     t, lat, lon, alt, status = [], [], [], [], []
-    for _conn, t_ns, raw in reader.messages(connections=conns):
-        msg = deserialize_cdr(raw, NAVSATFIX) if ros2 else deserialize(raw, NAVSATFIX)
+    for _conn, t_ns, raw in bag_messages(reader, conns, path, topic):
+        msg = deserialize_or_none(raw, NAVSATFIX, ros2=ros2)
+        if msg is None:  # one damaged message costs only itself
+            counts["gps_messages_damaged"] = counts.get("gps_messages_damaged", 0) + 1
+            continue
         t.append(stamp_us(msg.header, t_ns))
         lat.append(msg.latitude)
         lon.append(msg.longitude)
         alt.append(msg.altitude)
         status.append(msg.status.status)
     lat_a, lon_a = np.array(lat, float), np.array(lon, float)
-    valid = (np.array(status, np.int64) >= 0) & np.isfinite(lat_a) & np.isfinite(lon_a)
+    valid = valid_fix_mask(np.array(status, np.int64), lat_a, lon_a)
     counts["gps_fixes_invalid"] = int((~valid).sum())
     if valid.sum() < 2:
         raise SourceError(f"{topic}: only {int(valid.sum())} of {len(valid)} fixes are valid (status >= 0, finite)",
@@ -243,6 +284,18 @@ def navsatfix_track(reader: Any, conns: list[Any], path: Path, topic: str, count
     track, dup = sort_unique_times(track)
     counts["gps_fixes_duplicate_time"] = dup
     return track
+
+
+def valid_fix_mask(status: np.ndarray, lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
+    return (status >= 0) & np.isfinite(lat) & np.isfinite(lon) & (np.abs(lat) <= 90) & (np.abs(lon) <= 180)
+
+
+def deserialize_or_none(raw: Any, msgtype: str, *, ros2: bool = False) -> Any:
+    """The message, or None when its bytes do not deserialise (damage inside one message)."""
+    try:
+        return deserialize_cdr(raw, msgtype) if ros2 else deserialize(raw, msgtype)
+    except Exception:
+        return None
 
 
 def deserialize_cdr(raw: bytes | memoryview, msgtype: str) -> Any:
@@ -293,8 +346,12 @@ def image_frames(reader: Any, path: Path, topic: str, sensor_size: tuple[int, in
     check_topic_type(conns, path, topic, IMAGE)
     width, height = sensor_size
     skipped = 0
-    for _conn, t_ns, raw in reader.messages(connections=conns):
-        msg = deserialize(raw, IMAGE)
+    for _conn, t_ns, raw in bag_messages(reader, conns, path, topic):
+        try:
+            msg = deserialize(raw, IMAGE)
+        except Exception:
+            skipped += 1
+            continue
         image = image_to_grey(msg)
         if image is None or image.shape != (height, width):
             skipped += 1

@@ -10,7 +10,6 @@ Bins get ids 0..n-1 in that canonical order, so ``ShardSet(DIR).bins`` has ``id 
 
 from __future__ import annotations
 
-import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +20,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from evprep import __version__
+from evprep.atomic import atomic_directory, check_interrupted
 from evprep.errors import ConfigError, InputError, OutputError, OutputExistsError, SplitError
 from evprep.events import EventChunk
 from evprep.geo import LOCAL_CRS, PoseTrack, path_length, project_wgs84
@@ -117,16 +117,6 @@ def prepare_output(output: Path, overwrite: bool) -> None:
                               fix="overwrite_foreign")
 
 
-def _clear_output(output: Path) -> None:
-    # The manifest goes first: from here on the folder is not a dataset until the new manifest lands.
-    (output / MANIFEST_NAME).unlink(missing_ok=True)
-    for entry in output.iterdir():
-        if entry.is_dir():
-            shutil.rmtree(entry)
-        else:
-            entry.unlink()
-
-
 # -- the pipeline -----------------------------------------------------------------------------------
 
 
@@ -169,6 +159,18 @@ def _build(recs: list[Recording], output: Path, cfg: SplitConfig, *, overwrite: 
             raise ConfigError(f"queries {rule.pattern!r} matches every recording: no database would be left")
     crs, tracks = shared_tracks(recs)
     prepare_output(output, overwrite)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_directory(output) as staging:
+        # Built aside and swapped in at the end: a failing run, even with --overwrite, leaves the old
+        # directory as it was, and a second split into the same output is refused by the lock.
+        manifest = _write_split(recs, staging, cfg, crs, tracks, sensor_size, progress)
+    return SplitSummary(output, manifest)
+
+
+def _write_split(recs: list[Recording], output: Path, cfg: SplitConfig, crs: str, tracks: dict[str, PoseTrack],
+                 sensor_size: tuple[int, int], progress: bool) -> dict[str, Any]:
+    names = [r.name for r in recs]
+    rule = cfg.parsed_queries
     use_frames = cfg.frames and all(r.n_frames > 0 for r in recs)
     frames_note = None if use_frames or not cfg.frames else "not every recording has frames"
 
@@ -188,8 +190,6 @@ def _build(recs: list[Recording], output: Path, cfg: SplitConfig, *, overwrite: 
         what = "queries" if not test_queries.any() else "database bins"
         raise SplitError(f"the test split ({len(test_queries)} bins) has no {what}", fix="test_roles")
 
-    output.mkdir(parents=True, exist_ok=True)
-    _clear_output(output)
     kept = table[table["split"] != SplitLabel.REMOVED].sort_values(["split", "rec", "t_start"], kind="stable")
     kept = kept.reset_index(drop=True)
     kept["id"] = np.arange(len(kept), dtype=np.int64)
@@ -229,7 +229,7 @@ def _build(recs: list[Recording], output: Path, cfg: SplitConfig, *, overwrite: 
     manifest["counts"] = _counts(stats, table, len(kept), int(kept["ev_hi"].sub(kept["ev_lo"]).sum()))
     write_stats(stats, output / "stats.csv")
     write_manifest(output, manifest)
-    return SplitSummary(output, manifest)
+    return manifest
 
 
 def _recording_facts(recs: list[Recording], tracks: dict[str, PoseTrack], all_bins: list[RecordingBins],
@@ -306,6 +306,7 @@ def _write_shards(recs: list[Recording], kept: pd.DataFrame, output: Path, cfg: 
                                  config_hash=cfg.hash(), with_frames=use_frames,
                                  codec=cfg.shard_codec)
             for i in range(sl.start, sl.stop):
+                check_interrupted()
                 rec = recs[int(cols["rec"][i])]
                 if blocks is None or blocks.rec is not rec:
                     blocks = EventBlocks(rec)

@@ -76,5 +76,5 @@ def plot_split(manifest: dict[str, Any], bins: pd.DataFrame, output: str | os.Pa
 def plot_shard_dir(directory: str | os.PathLike[str], output: str | os.PathLike[str]) -> Path:
     from evprep.shards import ShardSet
 
-    with ShardSet(directory, verify=False) as shards:
+    with ShardSet(directory, verify=True) as shards:  # never plot bins of a damaged shard
         return plot_split(shards.manifest, shards.bins, output)
