@@ -10,7 +10,14 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from evprep.atomic import atomic_dir, atomic_path, check_output, partial_path, write_bytes_atomic, write_text_atomic
+from evprep.atomic import (
+    atomic_directory,
+    atomic_path,
+    check_output,
+    partial_path,
+    write_bytes_atomic,
+    write_text_atomic,
+)
 from evprep.emulator.v2e_text import V2eTextWriter
 from evprep.errors import OutputError, OutputExistsError
 from evprep.events import EventChunk
@@ -118,16 +125,14 @@ def test_a_failing_publish_removes_the_partial_file(tmp_path: Path, monkeypatch:
     assert leftovers(tmp_path) == []
 
 
-def test_atomic_dir_swaps_in_a_whole_folder_or_nothing(tmp_path: Path) -> None:
+def test_atomic_directory_swaps_in_a_whole_folder_or_nothing(tmp_path: Path) -> None:
     out = tmp_path / "export"
-    with pytest.raises(DiskFull), atomic_dir(out) as partial:
+    with pytest.raises(DiskFull), atomic_directory(out) as partial:
         (partial / "a.png").write_bytes(b"x")
         raise DiskFull
-    assert leftovers(tmp_path) == []
-    with atomic_dir(out) as partial:
+    assert leftovers(tmp_path) == [".export.lock"]  # the lock file stays; nothing else
+    with atomic_directory(out) as partial:
         (partial / "a.png").write_bytes(b"x")
-    with pytest.raises(OutputExistsError), atomic_dir(out):
-        pass
-    with atomic_dir(out, overwrite=True) as partial:
+    with atomic_directory(out) as partial:
         (partial / "b.png").write_bytes(b"y")
-    assert leftovers(tmp_path) == ["export"] and leftovers(out) == ["b.png"]
+    assert leftovers(tmp_path) == [".export.lock", "export"] and leftovers(out) == ["b.png"]
