@@ -10,7 +10,7 @@ import math
 import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from evprep.errors import ConfigError
 
@@ -25,6 +25,9 @@ class ModelConfig:
     est_init: str = "exact"  # kernel start: "exact" trilinear (instant) or "regression" onto it (the reference)
     est_kernel: str = "table"  # "table" (fast, interpolated MLP table) or "direct" (MLP per event and channel)
     est_table_size: int = 256  # table entries per channel spacing 1/(C-1) of the fast EST (see est.py)
+    # what an event adds to the EST grid: "reference" = t·k(t − t_n) into 2C polarity planes (the EST code)
+    # [ref]; "paper" = p·k(t − t_n), p = ±1, into C channels (the paper's eq. 5)
+    est_measure: Literal["paper", "reference"] = "reference"
     # Input geometry: "reference" = the EST reference (centre square crop, nearest resize to 224×224);
     # otherwise crop ("none", "center-square" or "HxW", centred) then resize ("none" or "HxW").
     input: str = "reference"
@@ -36,6 +39,8 @@ class ModelConfig:
     backbone_cut: str = "layer4"  # last ResNet stage kept: "layer4" [paper] or "layer3" (stride 16, small inputs)
     weights: str = ""  # local torchvision state_dict file; empty = random init (weights=None)
     clusters: int = 64  # NetVLAD K [ref]
+    # NetVLAD soft assignment: "paper" = eq. 7 (bias, w = 2αc, b = −α‖c‖²); "v1" = no bias, w = α·c/‖c‖ [ref]
+    netvlad_init: Literal["paper", "v1"] = "v1"
 
 
 @dataclass(frozen=True)
@@ -127,6 +132,8 @@ def _check(config: Config) -> Config:
         "model.input": (m.input, ("reference", "custom")),
         "model.resize_mode": (m.resize_mode, ("nearest", "bilinear")),
         "model.normalize": (m.normalize, ("none", "rms")),
+        "model.est_measure": (m.est_measure, ("paper", "reference")),
+        "model.netvlad_init": (m.netvlad_init, ("paper", "v1")),
         "mining.distance": (mi.distance, ("l2", "squared")),
         "mining.violation": (mi.violation, ("l2", "squared")),
         "train.optimizer": (t.optimizer, ("adam", "sgd")),

@@ -19,7 +19,7 @@ class EventVPRNet(nn.Module):
         self.input_transform = InputTransform(config, sensor_size)
         self.backbone, dim = build_backbone(config.backbone, self.representation.out_channels, config.weights,
                                                     config.backbone_cut)
-        self.netvlad = NetVLAD(config.clusters, dim)
+        self.netvlad = NetVLAD(config.clusters, dim, form=config.netvlad_init)
 
     @property
     def descriptor_dim(self) -> int:

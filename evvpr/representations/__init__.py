@@ -18,9 +18,9 @@ def build_representation(config: ModelConfig, sensor_size: tuple[int, int], *, i
     name = config.representation
     if name == "est":
         return EST(sensor_size, config.channels, kernel=config.est_kernel, table_resolution=config.est_table_size,
-                   init=config.est_init if init else "random")
+                   init=config.est_init if init else "random", measure=config.est_measure)
     if name == "est-fixed":
-        return FixedEST(sensor_size, config.channels)
+        return FixedEST(sensor_size, config.channels, measure=config.est_measure)
     if name == "evg":
         return EventVoxelGrid(sensor_size, config.channels)
     if name == "ef":

@@ -1,9 +1,12 @@
 """The learnable EST voxel grid (Gehrig et al. 2019; the paper's event representation).
 
 Each event (x, y, t, p), t ∈ [0, 1] inside its bin, adds t · k(t − c/(C−1)) to time channel c of its
-polarity plane, where k is an MLP 1 → 30 → 30 → 1 with LeakyReLU(0.1), initialised to the trilinear
+polarity plane (``measure = "reference"``, the EST code [ref]), or p · k(t − c/(C−1)) with p = ±1 to time
+channel c of a single C-channel grid (``measure = "paper"``, the paper's eq. 5 with its kernel learned), where
+k is an MLP 1 → 30 → 30 → 1 with LeakyReLU(0.1), initialised to the trilinear
 kernel: exactly (default, :func:`set_trilinear`) or by regression as the reference does
-(:func:`fit_trilinear`). Output (B, 2C, H, W): the first C channels OFF, the last C ON [ref].
+(:func:`fit_trilinear`). Output (B, 2C, H, W), the first C channels OFF, the last C ON [ref]; or (B, C, H, W)
+for the paper's measure.
 
 Two formulations of the same function:
 
@@ -83,15 +86,19 @@ def fit_trilinear(mlp: KernelMLP, channels: int, *, steps: int = 1000, points: i
 
 class EST(nn.Module):
     def __init__(self, sensor_size: tuple[int, int], channels: int = 9, *, kernel: str = "table",
-                 table_resolution: int = 256, learnable: bool = True, init: str = "exact", init_steps: int = 1000):
+                 table_resolution: int = 256, learnable: bool = True, init: str = "exact", init_steps: int = 1000,
+                 measure: str = "reference"):
         super().__init__()
         if kernel not in ("table", "direct"):
             raise ValueError(f"kernel must be 'table' or 'direct', got {kernel!r}")
+        if measure not in ("reference", "paper"):
+            raise ValueError(f"measure must be 'reference' or 'paper', got {measure!r}")
         self.width, self.height = sensor_size
         self.channels = channels
         self.kernel = kernel
+        self.measure = measure
         self.resolution = table_resolution
-        self.out_channels = 2 * channels
+        self.out_channels = 2 * channels if measure == "reference" else channels
         self.mlp = KernelMLP()
         if init == "exact":
             set_trilinear(self.mlp, channels)
@@ -106,13 +113,19 @@ class EST(nn.Module):
     def forward(self, batch: EventBatch) -> torch.Tensor:
         x, y, t, p, b = split_events(batch.events)
         c_count, h, w = self.channels, self.height, self.width
-        grid = new_grid(batch.batch_size, 2 * c_count, h, w, batch.events)
-        # flat index of channel 0; channel c adds c·H·W (layout (B, 2, C, H, W), OFF plane first)
-        base = x + w * y + (w * h * c_count) * p + (w * h * c_count * 2) * b
+        planes = self.out_channels
+        grid = new_grid(batch.batch_size, planes, h, w, batch.events)
         t = t.float()
+        if self.measure == "reference":
+            # flat index of channel 0; channel c adds c·H·W (layout (B, 2, C, H, W), OFF plane first)
+            base = x + w * y + (w * h * c_count) * p + (w * h * planes) * b
+            weight = t  # the EST code's measure: the normalised timestamp
+        else:
+            base = x + w * y + (w * h * planes) * b
+            weight = (2 * p - 1).float()  # eq. 5: the polarity ±1, one signed grid
         if self.kernel == "direct":
             for c in range(c_count):
-                values = t * self.mlp(t - c / (c_count - 1))
+                values = weight * self.mlp(t - c / (c_count - 1))
                 grid.index_add_(0, base + w * h * c, values)
         else:
             table = self.mlp(self.table_s)
@@ -123,6 +136,6 @@ class EST(nn.Module):
             lo = lo.long()
             for c in range(c_count):
                 i = lo - c * self.resolution
-                values = t * torch.lerp(table[i], table[i + 1], frac)
+                values = weight * torch.lerp(table[i], table[i + 1], frac)
                 grid.index_add_(0, base + w * h * c, values)
-        return grid.view(batch.batch_size, 2 * c_count, h, w)
+        return grid.view(batch.batch_size, planes, h, w)

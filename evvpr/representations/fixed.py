@@ -12,22 +12,31 @@ from evvpr.representations.grid import new_grid, split_events, trilinear_kernel
 
 
 class FixedEST(nn.Module):
-    """EST with k = trilinear kernel: t · max(0, 1 − (C−1)|t − c/(C−1)|); (B, 2C, H, W), OFF first."""
+    """EST with k = trilinear kernel: t · max(0, 1 − (C−1)|t − c/(C−1)|), (B, 2C, H, W), OFF first
+    (``measure = "reference"``); or p · max(0, …) with p = ±1, (B, C, H, W) (``"paper"``: eq. 5 itself)."""
 
-    def __init__(self, sensor_size: tuple[int, int], channels: int = 9):
+    def __init__(self, sensor_size: tuple[int, int], channels: int = 9, measure: str = "reference"):
         super().__init__()
+        if measure not in ("reference", "paper"):
+            raise ValueError(f"measure must be 'reference' or 'paper', got {measure!r}")
         self.width, self.height = sensor_size
         self.channels = channels
-        self.out_channels = 2 * channels
+        self.measure = measure
+        self.out_channels = 2 * channels if measure == "reference" else channels
 
     def forward(self, batch: EventBatch) -> torch.Tensor:
         x, y, t, p, b = split_events(batch.events)
-        c_count, h, w = self.channels, self.height, self.width
-        grid = new_grid(batch.batch_size, 2 * c_count, h, w, batch.events)
-        base = x + w * y + (w * h * c_count) * p + (w * h * c_count * 2) * b
+        c_count, h, w, planes = self.channels, self.height, self.width, self.out_channels
+        grid = new_grid(batch.batch_size, planes, h, w, batch.events)
+        if self.measure == "reference":
+            base = x + w * y + (w * h * c_count) * p + (w * h * planes) * b
+            weight = t
+        else:
+            base = x + w * y + (w * h * planes) * b
+            weight = (2 * p - 1).to(t.dtype)
         for c in range(c_count):
-            grid.index_add_(0, base + w * h * c, t * trilinear_kernel(t - c / (c_count - 1), c_count))
-        return grid.view(batch.batch_size, 2 * c_count, h, w)
+            grid.index_add_(0, base + w * h * c, weight * trilinear_kernel(t - c / (c_count - 1), c_count))
+        return grid.view(batch.batch_size, planes, h, w)
 
 
 class EventVoxelGrid(nn.Module):

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# The paper's backbone ablation (Fig. 8): VGG16, AlexNet, ResNet18/34/50 with the EST representation on the
-# MVSEC experiment's shards. The paper: no significant difference (ResNet34 chosen).
+# The paper's backbone ablation (Fig. 8): VGG16, AlexNet, ResNet34 and "two other ResNet with different network
+# capacities" (not named: ResNet18 and ResNet50 are our choice) with the EST representation on the MVSEC
+# experiment's shards. The paper: no significant difference (ResNet34 chosen).
 #   pipelines/recipes/ablation_backbone.sh DATA_ROOT [OUT] | --sample [OUT] | --tiny [OUT]
 # Outputs: OUT/runs/backbone-*, OUT/ablation-backbone.{csv,md,png}.
 source "$(dirname "$0")/lib.sh"

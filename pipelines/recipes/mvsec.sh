@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The paper's MVSEC experiments (Table 1 and the left half of Table 3): Event-VPR trained on all five
-# sequences together and tested on each; NetVLAD on the intensity frames (same network, `frames`
+# sequences together and tested on each; NetVLAD on the intensity frames (our choice: the same network, `frames`
 # representation, frames at the event resolution) and SeqSLAM on the same test queries, φ = 20 m.
 #   pipelines/recipes/mvsec.sh DATA_ROOT [OUT] | --sample [OUT] | --tiny [OUT]
 # Paper, R@1 (%)    day1   day2   night1 night2 night3

@@ -41,6 +41,8 @@ def test_int_accepted_for_float_and_string_without_quotes():
     ("model.backbone_cut=layer2", "model.backbone_cut: expected one of layer4, layer3, got 'layer2'"),
     ("train.augment_shift_px=-1", "train.augment_shift_px: must be 0 or more, got -1"),
     ("train.augment_drop=1", "train.augment_drop: must be in [0, 1), got 1.0"),
+    ("model.netvlad_init=v2", "model.netvlad_init: expected one of paper, v1, got 'v2'"),
+    ("model.est_measure=ref", "model.est_measure: expected one of paper, reference, got 'ref'"),
 ])
 def test_bad_values_are_config_errors(override, message):
     with pytest.raises(ConfigError) as err:
@@ -83,3 +85,18 @@ def test_pipeline_files_load():
     assert (paper.model.backbone, paper.model.clusters, paper.model.input) == ("resnet34", 64, "reference")
     tiny = load_config(root / "tiny.toml")
     assert tiny.model.backbone == "resnet18"
+
+
+def test_paper_config_uses_the_paper_forms_and_the_small_configs_keep_todays():
+    """pipelines/event_vpr.toml: eq. 7 NetVLAD and eq. 5 EST; the quickstart, tiny and sample configs pin the
+    reference forms their documented results were made with (also the dataclass defaults, so that a
+    checkpoint saved before these keys existed loads as it was trained)."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2] / "pipelines"
+    paper = load_config(root / "event_vpr.toml").model
+    assert (paper.netvlad_init, paper.est_measure) == ("paper", "paper")
+    for name in ("quickstart.toml", "tiny.toml", "recipes/sample.toml"):
+        model = load_config(root / name).model
+        assert (model.netvlad_init, model.est_measure) == ("v1", "reference"), name
+    assert (Config().model.netvlad_init, Config().model.est_measure) == ("v1", "reference")

@@ -108,3 +108,81 @@ def test_network_end_to_end_descriptor():
     out = net(batch)
     assert out.shape == (3, 4 * 512) and net.descriptor_dim == 2048
     torch.testing.assert_close(out.norm(dim=1), torch.ones(3))
+
+
+# -- the two forms of the soft assignment (model.netvlad_init) ---------------------------------------------
+# K = 2, D = 2: centres c_1 = (1, 0), c_2 = (0, 2); local descriptors x_1 = (1, 0), x_2 = (0, 1).
+CENTRES = np.array([[1.0, 0.0], [0.0, 2.0]], dtype=np.float32)
+DESCRIPTORS = np.array([[1.0, 0.0], [0.0, 1.0]], dtype=np.float32)
+
+
+def test_paper_assignment_parameters_by_hand():
+    """‖x − c‖²: x_1 → (0, 5), gap 5; x_2 → (2, 1), gap 1; mean gap 3, so α = ln 100 / 3.
+    w_k = 2α c_k, b_k = −α‖c_k‖² (eq. 7)."""
+    from evvpr.models.netvlad import assignment_parameters
+
+    alpha, weight, bias = assignment_parameters(CENTRES, DESCRIPTORS, "paper")
+    assert alpha == pytest.approx(math.log(100) / 3)
+    np.testing.assert_allclose(weight, [[2 * alpha, 0.0], [0.0, 4 * alpha]], rtol=1e-6)
+    np.testing.assert_allclose(bias, [-alpha, -4 * alpha], rtol=1e-6)
+
+
+def test_v1_assignment_parameters_by_hand():
+    """Cosine similarity to the unit centres (1, 0), (0, 1): x_1 → (1, 0), x_2 → (0, 1); gap 1, α = ln 100;
+    w_k = α c_k/‖c_k‖, no bias [ref]."""
+    from evvpr.models.netvlad import assignment_parameters
+
+    alpha, weight, bias = assignment_parameters(CENTRES, DESCRIPTORS, "v1")
+    assert alpha == pytest.approx(math.log(100))
+    np.testing.assert_allclose(weight, [[alpha, 0.0], [0.0, alpha]], rtol=1e-6)
+    assert bias is None
+
+
+def _soft(form: str, alpha: float) -> torch.Tensor:
+    from evvpr.models.netvlad import assignment_parameters
+
+    vlad = NetVLAD(clusters=2, dim=2, form=form)
+    fitted_alpha, weight, bias = assignment_parameters(CENTRES, DESCRIPTORS, form)
+    scale = alpha / fitted_alpha  # the same parameters at another α (the hand values below use α = 1)
+    with torch.no_grad():
+        vlad.assign.weight.copy_(torch.from_numpy(weight * scale)[:, :, None, None])
+        if bias is not None:
+            vlad.assign.bias.copy_(torch.from_numpy(bias * scale))
+    x = torch.from_numpy(DESCRIPTORS.T.copy())[None, :, None, :]  # (1, D, 1, M = 2)
+    return vlad.soft_assignment(x)[0]  # (K, M)
+
+
+def test_soft_assignment_by_hand_paper_form():
+    """α = 1: ā_1(x_1) = e⁰ / (e⁰ + e⁻⁵) = 1 / (1 + e⁻⁵); ā_1(x_2) = e⁻² / (e⁻² + e⁻¹) = 1 / (1 + e)."""
+    soft = _soft("paper", 1.0)
+    a11, a12 = 1 / (1 + math.exp(-5)), 1 / (1 + math.e)
+    torch.testing.assert_close(soft, torch.tensor([[a11, a12], [1 - a11, 1 - a12]]), atol=1e-6, rtol=0)
+
+
+def test_soft_assignment_by_hand_v1_form():
+    """α = 1: logits x·c_k/‖c_k‖: x_1 → (1, 0), x_2 → (0, 1): ā_1 = e / (e + 1), then 1 / (1 + e)."""
+    soft = _soft("v1", 1.0)
+    a = math.e / (math.e + 1)
+    torch.testing.assert_close(soft, torch.tensor([[a, 1 - a], [1 - a, a]]), atol=1e-6, rtol=0)
+
+
+def test_netvlad_forms_have_a_bias_or_not_and_init_sets_it():
+    paper, v1 = NetVLAD(2, 2, form="paper"), NetVLAD(2, 2, form="v1")
+    assert paper.assign.bias is not None and paper.assign.bias.requires_grad
+    assert v1.assign.bias is None
+    data = np.concatenate([np.tile(CENTRES[0], (50, 1)), np.tile([0.0, 1.0], (50, 1))]).astype(np.float32)
+    data += 0.01 * np.random.default_rng(0).standard_normal(data.shape).astype(np.float32)
+    alpha = paper.init_from_descriptors(data, seed=0, nredo=3)
+    c = paper.centroids.detach()
+    torch.testing.assert_close(paper.assign.weight[:, :, 0, 0], 2 * alpha * c)
+    torch.testing.assert_close(paper.assign.bias, -alpha * (c ** 2).sum(dim=1))
+    with pytest.raises(ValueError, match="form must be one of paper, v1"):
+        NetVLAD(2, 2, form="v2")
+
+
+def test_network_builds_the_configured_netvlad_form():
+    cfg = ModelConfig(representation="est-fixed", channels=3, input="custom", backbone="resnet18", clusters=4,
+                      netvlad_init="paper", est_measure="paper")
+    net = EventVPRNet(cfg, (32, 24))
+    assert net.netvlad.form == "paper" and net.netvlad.assign.bias is not None
+    assert net.representation.out_channels == 3 and net.backbone[0].in_channels == 3

@@ -42,6 +42,33 @@ def test_fixed_est_by_hand():
     assert grid[1].abs().sum() == 0 and grid[3].abs().sum() == 0  # empty bins
 
 
+def test_fixed_est_paper_measure_by_hand():
+    """The paper's eq. 5: p · max(0, 1 − 2|t − c/2|) with p = ±1 into C = 3 channels (no t factor, one grid)."""
+    grid = FixedEST(SENSOR, channels=3, measure="paper")(BATCH)
+    assert grid.shape == (4, 3, 3, 4)
+    expected = torch.zeros(4, 3, 3, 4)
+    expected[0, 0, 2, 1] = +0.5  # ON t = 0.25: c = 0 and c = 1 get 1 − 2·0.25 = 0.5
+    expected[0, 1, 2, 1] = +0.5 - 0.5  # … and the OFF event at t = 0.75 takes 0.5 from c = 1
+    expected[0, 2, 2, 1] = -0.5  # OFF, c = 2
+    expected[2, 2, 0, 3] = 1.0  # ON, t = 1: c = 2 gets 1
+    torch.testing.assert_close(grid, expected)
+
+
+@pytest.mark.parametrize("kernel", ["table", "direct"])
+def test_learnable_est_paper_measure_by_hand(kernel):
+    """Exactly initialised, the learnable EST with the paper's measure gives the hand values above; the
+    reference measure gives those of test_fixed_est_by_hand."""
+    est = EST(SENSOR, channels=3, kernel=kernel, measure="paper")
+    assert est.out_channels == 3
+    torch.testing.assert_close(est(BATCH), FixedEST(SENSOR, 3, measure="paper")(BATCH), atol=1e-5, rtol=0)
+    reference = EST(SENSOR, channels=3, kernel=kernel)
+    assert reference.out_channels == 6
+    torch.testing.assert_close(reference(BATCH), FixedEST(SENSOR, 3)(BATCH), atol=1e-5, rtol=0)
+    assert build_representation(ModelConfig(channels=3, est_measure="paper"), SENSOR).out_channels == 3
+    with pytest.raises(ValueError, match="measure must be 'reference' or 'paper'"):
+        EST(SENSOR, 3, measure="ref")
+
+
 def test_evg_ignores_polarity():
     grid = EventVoxelGrid(SENSOR, channels=3)(BATCH)
     assert grid.shape == (4, 3, 3, 4)
