@@ -98,14 +98,19 @@ def train(shards: Path, run_dir: Path, config_file: Path | None, overrides: tupl
 @click.option("--no-positive", type=click.Choice(["keep", "drop"]),
               help="Queries without a database bin within φ: keep as misses or drop (default: the run's).")
 @click.option("--batch-size", type=click.IntRange(min=1), help="Bins per forward pass.")
+@click.option("--database", type=click.Choice(["union", "per-recording"]), default="union", show_default=True,
+              help="Retrieve among the whole split's database, or among the query recording's own database bins.")
+@click.option("--exclude-same-recording", "exclude_s", type=click.FloatRange(min=0), metavar="SECONDS",
+              help="Also report recalls with the database bins of the query's own recording within ±SECONDS "
+                   "excluded (beside the paper's protocol).")
 @device_option
 @quiet_option
 def eval_cmd(run: Path, shards: Path, split: str, out_dir: Path | None, phi: float | None, no_positive: str | None,
-             batch_size: int | None, device: str, quiet: bool) -> None:
-    """Recall@N of a trained run (RUN directory or checkpoint file) on a split of SHARDS."""
+             batch_size: int | None, database: str, exclude_s: float | None, device: str, quiet: bool) -> None:
+    """Recall@N, PR-AUC and R@100P of a trained run (RUN directory or checkpoint file) on a split of SHARDS."""
     from evprep.errors import ConfigError
     from evprep.shards import ShardSet
-    from evvpr.evaluate import evaluate_shards, load_model, write_recalls
+    from evvpr.evaluate import evaluate_shards_protocols, load_model, write_protocol_recalls
 
     torch_device = _torch_device(device)
     shard_set = ShardSet(_shard_dir(shards))
@@ -115,17 +120,21 @@ def eval_cmd(run: Path, shards: Path, split: str, out_dir: Path | None, phi: flo
         phi_m = float(shard_set.thresholds["phi_m"])
     if phi_m <= 0:
         raise ConfigError(f"--phi must be positive, got {phi_m}")
-    result = evaluate_shards(model, shard_set, split, phi_m=phi_m, ns=config.eval.recall_n,
-                             no_positive=no_positive or config.eval.no_positive,
-                             batch_size=batch_size or config.eval.batch_size, device=torch_device,
-                             frames=config.model.representation == "frames",
-                             num_workers=config.train.num_workers, progress=not quiet)
+    rule = no_positive or config.eval.no_positive
+    results = evaluate_shards_protocols(model, shard_set, split, phi_m=phi_m, ns=config.eval.recall_n,
+                                        no_positive=rule, batch_size=batch_size or config.eval.batch_size,
+                                        device=torch_device, frames=config.model.representation == "frames",
+                                        num_workers=config.train.num_workers, progress=not quiet,
+                                        database=database, exclude_same_recording_s=exclude_s)
     if out_dir is None:
         out_dir = (run if run.is_dir() else ckpt.parent) / f"eval-{split}"
-    write_recalls(result, out_dir)
-    click.echo(result.table.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
-    overall = result.table[result.table["recording"] == "all"].iloc[0]
-    handling = "counted as misses" if result.no_positive == "keep" else "left out"
+    write_protocol_recalls(results, out_dir, phi_m, rule)
+    for result in results:
+        if len(results) > 1:
+            click.echo(f"-- {result.name}")
+        click.echo(result.table.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
+    overall = results[0].table[results[0].table["recording"] == "all"].iloc[0]
+    handling = "counted as misses" if rule == "keep" else "left out"
     click.echo(f"{ckpt} on {split}: {int(overall['queries'])} queries, {int(overall['without_positive'])} without a "
                f"database bin within {phi_m:g} m ({handling}); wrote {out_dir}")
 

@@ -97,7 +97,7 @@ def compare_cmd(runs: tuple[str, ...], seqslam_dirs: tuple[str, ...], prefix: Pa
                 groups: tuple[str, ...], chart: Path | None, title: str, allow_mismatch: bool) -> None:
     """Per-recording Recall@N of several runs (RUN or LABEL=RUN) in the paper's Table 3 layout."""
     from evprep.errors import ConfigError
-    from evvpr.compare import bar_chart, compare, load_result, markdown, wide, write_comparison
+    from evvpr.compare import bar_chart, compare, load_result, markdown, wide, with_variants, write_comparison
 
     parsed = []
     for g in groups:
@@ -105,7 +105,7 @@ def compare_cmd(runs: tuple[str, ...], seqslam_dirs: tuple[str, ...], prefix: Pa
         if not sep or not label or not pattern:
             raise ConfigError(f"expected LABEL=GLOB, got {g!r}", where="--group")
         parsed.append((label, pattern))
-    results = [load_result(r, split) for r in runs] + [load_result(s, split) for s in seqslam_dirs]
+    results = with_variants([load_result(r, split) for r in runs] + [load_result(s, split) for s in seqslam_dirs])
     long = compare(results, parsed, allow_mismatch)
     written = write_comparison(long, prefix)
     if chart is not None:

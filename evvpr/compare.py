@@ -28,6 +28,9 @@ class MethodResult:
     phi_m: float
     no_positive: str
     path: Path
+    database: str = "union"  # the retrieval database of the rows: "union" (the paper's) or "per-recording"
+    top1: pd.DataFrame | None = None  # per query: recording, distance, correct, has_positive (PR measures)
+    variants: tuple[MethodResult, ...] = ()  # the other protocols evaluated with it (evvpr eval --exclude-...)
 
 
 def find_recalls(path: Path, split: str = "test") -> Path:
@@ -62,7 +65,47 @@ def load_result(spec: str, split: str = "test", label: str | None = None) -> Met
         raise FormatError(f"not a recalls.json written by evvpr ({err})", path=recalls) from err
     if "recording" not in table or "queries" not in table or not any(c.startswith("R@") for c in table):
         raise FormatError("expected rows with recording, queries and R@N", path=recalls)
-    return MethodResult(label or default_label(path, recalls), table, phi_m, no_positive, recalls)
+    label = label or default_label(path, recalls)
+    protocols = data.get("protocols") or []
+    try:
+        variants = tuple(MethodResult(f"{label} ({p['protocol']})", pd.DataFrame(p["rows"]), phi_m, no_positive,
+                                      recalls, str(p["database"]), _top1_frame(p.get("top1")))
+                         for p in protocols[1:])
+        top1 = _top1_frame(protocols[0].get("top1")) if protocols else None
+    except (KeyError, TypeError, ValueError) as err:
+        raise FormatError(f"unreadable protocols in recalls.json ({err})", path=recalls) from err
+    return MethodResult(label, table, phi_m, no_positive, recalls, str(data.get("database", "union")), top1, variants)
+
+
+def _top1_frame(data: dict | None) -> pd.DataFrame | None:
+    if data is None:
+        return None
+    frame = pd.DataFrame(data)
+    frame["distance"] = pd.to_numeric(frame["distance"]).fillna(np.inf)  # JSON null = no database bin at all
+    return frame.astype({"correct": bool, "has_positive": bool})
+
+
+def with_variants(results: Sequence[MethodResult]) -> list[MethodResult]:
+    """Each result followed by its other protocols as methods of their own ("LABEL (protocol)"), so that the
+    honest number stands beside the paper-faithful one in every table."""
+    return [item for r in results for item in (r, *r.variants)]
+
+
+PR_COLUMNS = ("AUC-PR", "Recall@P100")
+
+
+def group_precision_recall(result: MethodResult, pattern: str) -> dict[str, float]:
+    """AUC-PR and recall at 100 % precision (percent) of the queries of the recordings matching ``pattern``,
+    recomputed from the per-query top-1 data (NaN when the input has none, e.g. SeqSLAM)."""
+    from evvpr.evaluate import precision_recall
+
+    if result.top1 is None:
+        return dict.fromkeys(PR_COLUMNS, float("nan"))
+    top1 = result.top1[[fnmatch.fnmatchcase(str(r), pattern) for r in result.top1["recording"]]]
+    if result.no_positive == "drop":
+        top1 = top1[top1["has_positive"]]
+    pr = precision_recall(top1["distance"].to_numpy(), top1["correct"].to_numpy())
+    return {"AUC-PR": 100.0 * float(pr["auc"]), "Recall@P100": 100.0 * float(pr["recall_at_100p"])}
 
 
 def recall_columns(table: pd.DataFrame) -> list[str]:
@@ -85,6 +128,8 @@ def group_recordings(result: MethodResult, groups: Sequence[tuple[str, str]]) ->
         for c in cols:
             hits = np.round(part[c].to_numpy(np.float64) / 100.0 * denominator).sum()
             row[c] = 100.0 * hits / total if total else float("nan")
+        if any(c in result.table for c in PR_COLUMNS):
+            row.update(group_precision_recall(result, pattern))
         rows.append(row)
     rows.append(result.table[result.table["recording"] == "all"].iloc[0].to_dict())
     return pd.DataFrame(rows)
@@ -110,12 +155,18 @@ def compare(results: Sequence[MethodResult], groups: Sequence[tuple[str, str]] =
             if c != counts[first]:
                 raise ConfigError(f"{label} and {first} were evaluated on different queries (per-recording counts "
                                   "differ); pass --allow-mismatch to compare anyway")
+        databases = {r.database for r in results}
+        if len(databases) > 1:
+            raise ConfigError("the inputs were evaluated against different databases ("
+                              + ", ".join(f"{r.label} {r.database}" for r in results)
+                              + "); pass --allow-mismatch to compare anyway")
     parts = []
     for r in results:
         table = group_recordings(r, groups) if groups else r.table
         parts.append(table.assign(method=r.label, phi_m=r.phi_m))
     long = pd.concat(parts, ignore_index=True)
-    return long[["method", "recording", "queries", "without_positive", *recall_columns(long), "phi_m"]]
+    extra = [c for c in PR_COLUMNS if c in long]
+    return long[["method", "recording", "queries", "without_positive", *recall_columns(long), *extra, "phi_m"]]
 
 
 def wide(long: pd.DataFrame, column: str = "R@1") -> pd.DataFrame:
@@ -146,6 +197,10 @@ def write_comparison(long: pd.DataFrame, prefix: Path) -> list[Path]:
     write_text_atomic(long_path, long.to_csv(index=False, float_format="%.2f"))
     phi = ", ".join(f"{v:g}" for v in sorted(set(long["phi_m"])))
     sections = [markdown(wide(long, c), f"Recall@{c[2:]} (%), φ = {phi} m") for c in cols]
+    titles = {"AUC-PR": "Area under the top-1 precision–recall curve (%)",
+              "Recall@P100": "Recall at 100 % precision (%)"}
+    sections += [markdown(wide(long, c), f"{titles[c]}, φ = {phi} m") for c in PR_COLUMNS
+                 if c in long and long[c].notna().any()]
     write_text_atomic(md_path, "\n\n".join(sections) + "\n")
     return [csv_path, long_path, md_path]
 

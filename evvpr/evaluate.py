@@ -221,3 +221,257 @@ def write_embeddings(path: Path, descriptors: np.ndarray, bins: pd.DataFrame, *,
             h5.create_dataset(col, data=bins[col].astype(str).to_numpy().astype(object), dtype=string)
     os.replace(tmp, path)
     return path
+
+
+# -- evaluation protocols beyond the paper's (issue 14 §3) ---------------------------------------------------
+# The paper's protocol (the rows above): every query against the union database of the split. Two honest
+# variants: a database per recording ("tested each sequence separately"), and the exclusion of database bins
+# of the query's own recording within ±T seconds — with random database/query roles those are the query's
+# temporal neighbours (bins 20 ms apart: near duplicates, for events as much as for frames).
+DATABASE_MODES = ("union", "per-recording")
+
+
+def bin_centres_s(bins: pd.DataFrame) -> np.ndarray:
+    """Bin centre times in seconds (recording clock)."""
+    return (bins["t_start"].to_numpy(np.int64) + bins["t_end"].to_numpy(np.int64)) / 2e6
+
+
+def same_recording_within(query_recordings: Sequence[str], query_time_s: np.ndarray, db_recordings: Sequence[str],
+                          db_time_s: np.ndarray, seconds: float) -> list[np.ndarray]:
+    """For each query the sorted database positions of its own recording with |t_db − t_q| ≤ ``seconds``."""
+    db_rec = np.asarray(db_recordings, dtype=object)
+    by_recording: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for name in set(db_rec.tolist()):
+        positions = np.flatnonzero(db_rec == name)
+        order = np.argsort(db_time_s[positions], kind="stable")
+        by_recording[name] = (positions[order], np.asarray(db_time_s, dtype=np.float64)[positions[order]])
+    out = []
+    for name, t in zip(query_recordings, np.asarray(query_time_s, dtype=np.float64), strict=True):
+        if name not in by_recording:
+            out.append(np.empty(0, dtype=np.int64))
+            continue
+        positions, times = by_recording[name]
+        lo, hi = np.searchsorted(times, t - seconds, "left"), np.searchsorted(times, t + seconds, "right")
+        out.append(np.sort(positions[lo:hi]).astype(np.int64))
+    return out
+
+
+def search_database(query_desc: np.ndarray, db_desc: np.ndarray, k: int,
+                    excluded: Sequence[np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """((Q, k) database positions nearest first, (Q,) L2 distance of the first): exact faiss L2, ties by
+    database position, the positions ``excluded[q]`` never returned for query q. Rows with fewer than k
+    allowed bins are padded with −1 (distance inf when there is none)."""
+    import faiss
+
+    n_q, n_db = len(query_desc), len(db_desc)
+    ranked = np.full((n_q, k), -1, dtype=np.int64)
+    top1 = np.full(n_q, np.inf, dtype=np.float64)
+    if n_q == 0 or n_db == 0:
+        return ranked, top1
+    most = max((len(e) for e in excluded), default=0) if excluded is not None else 0
+    extra = min(n_db, k + most + 8)  # a few more than needed, so ties at the k-th place are ordered by position
+    index = faiss.IndexFlatL2(db_desc.shape[1])
+    index.add(np.ascontiguousarray(db_desc, dtype=np.float32))
+    dist, idx = index.search(np.ascontiguousarray(query_desc, dtype=np.float32), extra)
+    order = np.lexsort((idx, np.round(dist, 5)), axis=1)
+    idx, dist = np.take_along_axis(idx, order, axis=1), np.take_along_axis(dist, order, axis=1)
+    for q in range(n_q):
+        keep = idx[q] >= 0
+        if excluded is not None and len(excluded[q]):
+            keep &= ~np.isin(idx[q], excluded[q])
+        found, found_dist = idx[q][keep][:k], dist[q][keep]
+        ranked[q, :len(found)] = found
+        if len(found):
+            top1[q] = float(np.sqrt(max(float(found_dist[0]), 0.0)))  # faiss returns squared L2
+    return ranked, top1
+
+
+def precision_recall(distance: np.ndarray, correct: np.ndarray) -> dict[str, object]:
+    """Precision–recall of top-1 matches (VPR-Bench style): each query's best match is accepted when its
+    descriptor distance is ≤ a threshold τ; precision(τ) = correct accepted / accepted, recall(τ) = correct
+    accepted / all the queries given. One point per distinct finite distance (tied queries are accepted
+    together). ``auc``: trapezoidal area under precision over recall from recall 0 (the first point's
+    precision held back to recall 0) to the last point; ``recall_at_100p``: the largest recall of a point with
+    precision 1 (0 when the most confident match is wrong). Empty input → NaN."""
+    distance = np.asarray(distance, dtype=np.float64)
+    correct = np.asarray(correct, dtype=bool)
+    n = len(distance)
+    finite = np.isfinite(distance)
+    if n == 0:
+        return {"recall": [], "precision": [], "auc": float("nan"), "recall_at_100p": float("nan")}
+    if not finite.any():
+        return {"recall": [], "precision": [], "auc": 0.0, "recall_at_100p": 0.0}
+    order = np.argsort(distance[finite], kind="stable")
+    d, c = distance[finite][order], correct[finite][order]
+    tp, accepted = np.cumsum(c), np.arange(1, len(d) + 1)
+    last = np.r_[d[1:] != d[:-1], True]  # the last query of each run of tied distances
+    recall, precision = tp[last] / n, tp[last] / accepted[last]
+    xs, ys = np.r_[0.0, recall], np.r_[precision[0], precision]
+    auc = float(np.sum((xs[1:] - xs[:-1]) * (ys[1:] + ys[:-1]) / 2))
+    perfect = recall[precision == 1.0]
+    return {"recall": recall.tolist(), "precision": precision.tolist(), "auc": auc,
+            "recall_at_100p": float(perfect.max()) if len(perfect) else 0.0}
+
+
+@dataclass(frozen=True)
+class ProtocolResult:
+    """One evaluation protocol: the recall table (with AUC-PR and R@100P columns) and per-query top-1 data."""
+
+    name: str
+    table: pd.DataFrame
+    top1: pd.DataFrame  # recording, distance, correct, has_positive (one row per query)
+    database: str
+    exclude_same_recording_s: float | None
+
+    def to_json(self) -> dict:
+        top1 = self.top1.replace({np.inf: None})
+        return {"protocol": self.name, "database": self.database,
+                "exclude_same_recording_s": self.exclude_same_recording_s,
+                "rows": self.table.to_dict(orient="records"), "top1": top1.to_dict(orient="list")}
+
+
+def protocol_name(database: str, exclude_s: float | None) -> str:
+    name = "paper" if database == "union" else "per-recording"
+    return name if exclude_s is None else f"{name}, own recording ±{exclude_s:g} s excluded"
+
+
+def protocol_table(top1: pd.DataFrame, ranked: np.ndarray, true_positives: Sequence[np.ndarray], ns: Sequence[int],
+                   no_positive: str) -> pd.DataFrame:
+    """Rows per query recording plus ``all``: queries, without_positive, R@N, AUC-PR and R@100P (percent)."""
+    recordings = top1["recording"].to_numpy(dtype=object)
+    rows = []
+    for name in [*sorted(set(recordings.tolist())), "all"]:
+        picked = np.flatnonzero(np.ones(len(recordings), dtype=bool) if name == "all" else recordings == name)
+        recalls, without = recall_at_n(ranked[picked], [true_positives[i] for i in picked], ns, no_positive)
+        counted = picked if no_positive == "keep" else picked[top1["has_positive"].to_numpy()[picked]]
+        pr = precision_recall(top1["distance"].to_numpy()[counted], top1["correct"].to_numpy()[counted])
+        row = {"recording": name, "queries": len(picked), "without_positive": without}
+        row.update({f"R@{n}": 100.0 * r for n, r in recalls.items()})
+        row.update({"AUC-PR": 100.0 * float(pr["auc"]), "Recall@P100": 100.0 * float(pr["recall_at_100p"])})
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def evaluate_protocol(query_desc: np.ndarray, db_desc: np.ndarray, query_xy: np.ndarray, db_xy: np.ndarray,
+                      query_recordings: Sequence[str], db_recordings: Sequence[str], query_time_s: np.ndarray,
+                      db_time_s: np.ndarray, *, phi_m: float, ns: Sequence[int], no_positive: str,
+                      database: str = "union", exclude_same_recording_s: float | None = None) -> ProtocolResult:
+    """Recall@N, PR-AUC and recall at 100 % precision under one protocol. ``database = "per-recording"``
+    retrieves each query among its own recording's database bins only; ``exclude_same_recording_s = T``
+    removes the database bins of the query's recording within ±T s from both the retrieval and its true
+    positives (a query left without a true positive counts under ``no_positive``)."""
+    if database not in DATABASE_MODES:
+        raise ValueError(f"database must be one of {', '.join(DATABASE_MODES)}, got {database!r}")
+    q_rec, db_rec = np.asarray(query_recordings, dtype=object), np.asarray(db_recordings, dtype=object)
+    if exclude_same_recording_s is None:
+        excluded = [np.empty(0, dtype=np.int64) for _ in range(len(q_rec))]
+    else:
+        excluded = same_recording_within(q_rec, query_time_s, db_rec, db_time_s, exclude_same_recording_s)
+    ranked, distance = _search_excluding(query_desc, db_desc, max(ns), excluded, q_rec, db_rec, database)
+    true_positives = []
+    for q, found in enumerate(neighbours_within(query_xy, db_xy, phi_m)):
+        found = np.setdiff1d(found, excluded[q])
+        if database == "per-recording":  # the other recordings' database bins are out of reach
+            found = found[db_rec[found] == q_rec[q]] if len(found) else found
+        true_positives.append(found)
+    correct = np.array([bool(np.isin(ranked[q, 0], true_positives[q])) for q in range(len(q_rec))], dtype=bool)
+    top1 = pd.DataFrame({"recording": q_rec.astype(str), "distance": distance, "correct": correct,
+                         "has_positive": np.array([len(p) > 0 for p in true_positives], dtype=bool)})
+    table = protocol_table(top1, ranked, true_positives, ns, no_positive)
+    return ProtocolResult(protocol_name(database, exclude_same_recording_s), table, top1, database,
+                          exclude_same_recording_s)
+
+
+def _search_excluding(query_desc: np.ndarray, db_desc: np.ndarray, k: int, excluded: list[np.ndarray],
+                      q_rec: np.ndarray, db_rec: np.ndarray, database: str) -> tuple[np.ndarray, np.ndarray]:
+    """search_database over the union database, or, with ``per-recording``, over each query recording's own
+    database bins (positions mapped back to the union's)."""
+    if database == "union":
+        return search_database(query_desc, db_desc, k, excluded)
+    ranked = np.full((len(q_rec), k), -1, dtype=np.int64)
+    distance = np.full(len(q_rec), np.inf, dtype=np.float64)
+    for name in sorted(set(q_rec.tolist())):
+        qs, own = np.flatnonzero(q_rec == name), np.flatnonzero(db_rec == name)
+        local = {int(g): i for i, g in enumerate(own)}
+        local_excluded = [np.array([local[int(e)] for e in excluded[q] if int(e) in local], dtype=np.int64)
+                          for q in qs]
+        r, d = search_database(query_desc[qs], db_desc[own], k, local_excluded)
+        ranked[qs] = np.where(r >= 0, own[np.maximum(r, 0)] if len(own) else -1, -1)
+        distance[qs] = d
+    return ranked, distance
+
+
+def evaluate_shards_protocols(model: torch.nn.Module, shards, split: str, *, phi_m: float, ns: Sequence[int],
+                              no_positive: str, batch_size: int, device: torch.device, frames: bool = False,
+                              num_workers: int = 0, progress: bool = False, database: str = "union",
+                              exclude_same_recording_s: float | None = None) -> list[ProtocolResult]:
+    """The split's queries against its database under ``database``, then (if asked) the same with the query's
+    own recording excluded within ±T s: [primary, variant]. Descriptors are computed once."""
+    from evprep.errors import ShardError
+
+    bins = shards.bins
+    db_rows, q_rows = split_rows(bins, split, 0), split_rows(bins, split, 1)
+    if len(db_rows) == 0 or len(q_rows) == 0:
+        raise ShardError(f"the {split} split has {len(db_rows)} database and {len(q_rows)} query bins; "
+                         "evaluation needs both", path=shards.directory)
+    dataset = ShardDataset(shards, frames=frames)
+    db = compute_descriptors(model, dataset, db_rows, batch_size=batch_size, device=device, progress=progress,
+                             desc="database", num_workers=num_workers)
+    queries = compute_descriptors(model, dataset, q_rows, batch_size=batch_size, device=device, progress=progress,
+                                  desc="queries", num_workers=num_workers)
+    xy = bins[["easting", "northing"]].to_numpy(dtype=np.float64)
+    recordings = bins["recording"].astype(str).to_numpy()
+    centres = bin_centres_s(bins)
+    common = dict(phi_m=phi_m, ns=ns, no_positive=no_positive, database=database)
+    args = (queries, db, xy[q_rows], xy[db_rows], recordings[q_rows], recordings[db_rows], centres[q_rows],
+            centres[db_rows])
+    results = [evaluate_protocol(*args, **common)]
+    if exclude_same_recording_s is not None:
+        results.append(evaluate_protocol(*args, **common, exclude_same_recording_s=exclude_same_recording_s))
+    return results
+
+
+def write_protocol_recalls(results: Sequence[ProtocolResult], out_dir: Path, phi_m: float,
+                           no_positive: str) -> list[Path]:
+    """recalls.csv (every protocol's rows, column ``protocol``), recalls.json (the first protocol's rows at the
+    top level as before, every protocol under ``protocols``), recall_at_n.png (first protocol) and
+    pr_curve.png (top-1 precision–recall of every protocol, overall)."""
+    primary = results[0]
+    legacy = RecallTable(primary.table, float(phi_m), no_positive)
+    csv_path, json_path, png_path = write_recalls(legacy, out_dir)
+    with atomic_path(csv_path) as tmp:
+        pd.concat([r.table.assign(protocol=r.name) for r in results], ignore_index=True).to_csv(
+            tmp, index=False, float_format="%.2f")
+    data = legacy.to_json()
+    data["database"] = primary.database
+    data["pr_definition"] = ("top-1 match per query, its L2 descriptor distance the confidence (accepted when "
+                             "<= a threshold); correct when within phi_m; recall over the counted queries")
+    data["protocols"] = [r.to_json() for r in results]
+    write_text_atomic(json_path, json.dumps(data, indent=2))
+    return [csv_path, json_path, png_path, plot_precision_recall(results, out_dir / "pr_curve.png", no_positive)]
+
+
+def plot_precision_recall(results: Sequence[ProtocolResult], path: Path, no_positive: str = "keep") -> Path:
+    """Overall top-1 precision–recall curve of each protocol (PNG, written atomically)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.8))
+    for r in results:
+        counted = r.top1 if no_positive == "keep" else r.top1[r.top1["has_positive"]]
+        pr = precision_recall(counted["distance"].to_numpy(), counted["correct"].to_numpy())
+        ax.plot(np.r_[0.0, pr["recall"]] * 100, np.r_[pr["precision"][:1] or [1.0], pr["precision"]] * 100,
+                label=f"{r.name} (AUC {100 * float(pr['auc']):.1f})", linewidth=1.5)
+    ax.set_xlabel("Recall (%)")
+    ax.set_ylabel("Precision (%)")
+    ax.set_xlim(0, 100)
+    ax.set_ylim(0, 102)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
+    plt.close(fig)
+    return path

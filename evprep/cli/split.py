@@ -67,6 +67,8 @@ def echo_shard_dir_info(directory: Path, as_json: bool) -> None:
               "[default: none]")
 @click.option("--frames/--no-frames", default=None,
               help="Store the intensity frame nearest each bin (when every recording has frames).  [default: on]")
+@click.option("--same-local-frame", is_flag=True,
+              help="Several recordings with a local CRS (e.g. MVSEC HDF5 poses) share one coordinate frame.")
 @overwrite_option
 @quiet_option
 def split_cmd(
@@ -75,7 +77,7 @@ def split_cmd(
     test_fraction: float | None, buffer: float | None, queries: str | None, lambda_m: float | None,
     delta_m: float | None, phi_m: float | None, random_negatives: int | None, hard_negatives: int | None,
     seed: int | None, shard_bins: int | None, shard_mb: float | None, shard_codec: str | None, frames: bool | None,
-    overwrite: bool, quiet: bool,
+    same_local_frame: bool, overwrite: bool, quiet: bool,
 ) -> None:
     """Bin recordings, split them into geographically separate train/test sets, write shards."""
     from evprep.split.config import build_config
@@ -90,7 +92,8 @@ def split_cmd(
         hard_negatives=hard_negatives, seed=seed, shard_bins=shard_bins, shard_mb=shard_mb, shard_codec=shard_codec,
         frames=frames,
     )
-    summary = build_split(list(recordings), output, cfg, overwrite=overwrite, progress=not quiet)
+    summary = build_split(list(recordings), output, cfg, overwrite=overwrite, progress=not quiet,
+                          same_local_frame=same_local_frame)
     for line in summary.lines():
         click.echo(line)
 

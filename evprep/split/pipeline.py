@@ -83,11 +83,20 @@ def _open_all(paths: Sequence[Path]) -> list[Recording]:
     return sorted(recs, key=lambda r: r.name)
 
 
-def shared_tracks(recs: Sequence[Recording]) -> tuple[str, dict[str, PoseTrack]]:
-    """Every recording's track on one plane: the most common CRS; other UTM zones are re-projected from lat/lon."""
+def shared_tracks(recs: Sequence[Recording], same_local_frame: bool = False) -> tuple[str, dict[str, PoseTrack]]:
+    """Every recording's track on one plane: the most common CRS; other UTM zones are re-projected from lat/lon.
+
+    Several recordings in a ``local`` frame are refused unless ``same_local_frame``: a local frame (MVSEC's
+    HDF5 Cartographer poses, for one) starts at its own recording's origin, so two of them put different
+    streets at the same coordinates and the split, the positives and φ would be meaningless."""
     tracks = {r.name: r.poses() for r in recs}
     paths = {r.name: r.path for r in recs}
     crss = [t.crs for t in tracks.values()]
+    local = sorted(name for name, t in tracks.items() if t.crs == LOCAL_CRS)
+    if len(local) > 1 and not same_local_frame:
+        raise SplitError(f"{len(local)} recordings ({', '.join(local)}) have local coordinate frames (CRS local); "
+                         "each local frame belongs to its own recording, so their positions cannot be compared. "
+                         "Pass --same-local-frame if they really share one frame")
     target = max(sorted(set(crss)), key=crss.count)
     out: dict[str, PoseTrack] = {}
     for name, track in tracks.items():
@@ -144,18 +153,21 @@ def _concat(all_bins: list[RecordingBins]) -> pd.DataFrame:
 
 def build_split(
     recordings: Sequence[Path], output: Path, cfg: SplitConfig, *, overwrite: bool = False, progress: bool = True,
+    same_local_frame: bool = False,
 ) -> SplitSummary:
-    """Write a shard directory from recording files; see the module docstring for the order of things."""
+    """Write a shard directory from recording files; see the module docstring for the order of things.
+    ``same_local_frame``: the caller states that several ``local``-CRS recordings share one frame."""
     output = Path(output)
     recs = _open_all(list(recordings))
     try:
-        return _build(recs, output, cfg, overwrite=overwrite, progress=progress)
+        return _build(recs, output, cfg, overwrite=overwrite, progress=progress, same_local_frame=same_local_frame)
     finally:
         for rec in recs:
             rec.close()
 
 
-def _build(recs: list[Recording], output: Path, cfg: SplitConfig, *, overwrite: bool, progress: bool) -> SplitSummary:
+def _build(recs: list[Recording], output: Path, cfg: SplitConfig, *, overwrite: bool, progress: bool,
+           same_local_frame: bool = False) -> SplitSummary:
     names = [r.name for r in recs]
     sizes = {r.sensor_size for r in recs}
     if len(sizes) > 1:
@@ -168,7 +180,7 @@ def _build(recs: list[Recording], output: Path, cfg: SplitConfig, *, overwrite: 
             raise ConfigError(f"--queries {rule.pattern!r} matches none of the recordings ({', '.join(names)})")
         if len(matched) == len(names):
             raise ConfigError(f"--queries {rule.pattern!r} matches every recording: no database would be left")
-    crs, tracks = shared_tracks(recs)
+    crs, tracks = shared_tracks(recs, same_local_frame)
     prepare_output(output, overwrite)
     use_frames = cfg.frames and all(r.n_frames > 0 for r in recs)
     frames_note = None if use_frames or not cfg.frames else "not every recording has frames"

@@ -186,6 +186,21 @@ def test_recordings_in_different_frames_are_refused(recordings: list[Path], tmp_
                       "projected into it (a local frame has no geographic coordinates)\n")
 
 
+def test_several_local_frames_are_refused_unless_stated_to_be_one(tmp_path: Path) -> None:
+    a = write_straight_drive(tmp_path / "a.h5", length_m=400.0, crs="local")
+    b = write_straight_drive(tmp_path / "b.h5", length_m=400.0, seed=3, crs="local")
+    code, output = run("split", str(a), str(b), "-o", str(tmp_path / "o"), "--window", "time:1s", "-q")
+    assert (code, output) == (1, "Error: 2 recordings (a, b) have local coordinate frames (CRS local); each local "
+                                 "frame belongs to its own recording, so their positions cannot be compared. Pass "
+                                 "--same-local-frame if they really share one frame\n")
+    assert not (tmp_path / "o").exists()
+    code, output = run("split", str(a), str(b), "-o", str(tmp_path / "o"), "--window", "time:1s", "--cell", "50",
+                       "--same-local-frame", "-q")
+    assert code == 0, output
+    code, output = run("split", str(a), "-o", str(tmp_path / "one"), "--window", "time:1s", "--cell", "50", "-q")
+    assert code == 0, output  # one local recording is its own frame: nothing to compare
+
+
 def test_other_utm_zones_are_projected_into_the_shared_one(tmp_path: Path) -> None:
     # The same road written once in zone 18 and once in zone 17: the split puts both on zone 18's plane.
     a = write_straight_drive(tmp_path / "a.h5", length_m=400.0)
