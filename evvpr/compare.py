@@ -97,7 +97,7 @@ PR_COLUMNS = ("AUC-PR", "Recall@P100")
 def group_precision_recall(result: MethodResult, pattern: str) -> dict[str, float]:
     """AUC-PR and recall at 100 % precision (percent) of the queries of the recordings matching ``pattern``,
     recomputed from the per-query top-1 data (NaN when the input has none, e.g. SeqSLAM)."""
-    from evvpr.evaluate import precision_recall
+    from evvpr.precision_recall import precision_recall
 
     if result.top1 is None:
         return dict.fromkeys(PR_COLUMNS, float("nan"))

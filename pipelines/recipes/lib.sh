@@ -57,6 +57,18 @@ train_eval() {
   fi
 }
 
+# train_only NAME SHARDS [--set k=v ...]: train OUT/runs/NAME (unless done), no evaluation
+train_only() {
+  local name="$1" shards="$2"; shift 2
+  local run="$OUT/runs/$name"
+  if [ ! -f "$run/.done" ]; then
+    rm -rf "$run"
+    evvpr train "$shards" --out "$run" --config "$TRAIN_CONFIG" ${TRAIN_SET[@]+"${TRAIN_SET[@]}"} "$@" \
+      --device "$DEVICE" -q
+    touch "$run/.done"
+  fi
+}
+
 # eval_on NAME RUN SHARDS [options]: evaluate a trained run on other shards into OUT/runs/NAME
 eval_on() {
   local name="$1" run="$2" shards="$3"; shift 3

@@ -2,7 +2,9 @@
 # The paper's transfer experiment (Table 2): the model trained on RobotCar's emulated events (the `all` model
 # of robotcar.sh), tested without fine-tuning on DDD17's real events; DDD17 is test-only, φ = 60 m.
 #   pipelines/recipes/transfer_ddd17.sh DATA_ROOT [OUT] | --sample [OUT] | --tiny [OUT]
-# DATA_ROOT holds the DDD17 freeway recordings rec*.hdf5 (the paper used 6). ROBOTCAR_RUN names the trained
+# DATA_ROOT holds the DDD17 freeway recordings rec*.hdf5 (or rec*_export.hdf5); the recordings used are those of
+# DDD17_RECORDINGS (default pipelines/ddd17_recordings.csv: the paper's 6, see docs/baselines.md for the paper's
+# inconsistency between its Tables 2 and 5), lines `<recording>,<label>`. ROBOTCAR_RUN names the trained
 # run (default: the robotcar recipe's OUT/runs/all for the same mode, trained first if missing).
 # Paper: R@1 73.3–80.2 %, R@5 88.5–92.2 % over the 6 recordings.
 # Outputs: OUT/shards, OUT/runs/robotcar-on-ddd17, OUT/transfer-ddd17.{csv,md}.
@@ -29,16 +31,29 @@ build_split(sorted((d.parent / 'recordings').glob('*.h5')), Path(sys.argv[1]) / 
 replace(tiny_config(seed=1), test_fraction=1.0, phi_m=60.0), overwrite=True, progress=False)" "$OUT"
   fi
 else
-  if [ "$MODE" = sample ]; then synth_sample ddd17; SRC="$OUT/raw/ddd17"; FLAGS=("${SAMPLE_SPLIT[@]}")
-  else SRC="$ROOT"; FLAGS=(); fi
   mkdir -p "$OUT/recordings"
   recs=()
-  for f in "$SRC"/*.hdf5; do
-    [ -f "$f" ] || { echo "Error: $SRC: no .hdf5 recordings" >&2; exit 1; }
-    rec="$OUT/recordings/$(basename "$f" .hdf5).h5"
-    [ -f "$rec" ] || evprep convert ddd17 "$f" -o "$rec" -q
-    recs+=("$rec")
-  done
+  if [ "$MODE" = sample ]; then
+    synth_sample ddd17; FLAGS=("${SAMPLE_SPLIT[@]}")
+    for f in "$OUT"/raw/ddd17/*.hdf5; do
+      [ -f "$f" ] || { echo "Error: $OUT/raw/ddd17: no .hdf5 recordings" >&2; exit 1; }
+      rec="$OUT/recordings/$(basename "$f" .hdf5).h5"
+      [ -f "$rec" ] || evprep convert ddd17 "$f" -o "$rec" -q
+      recs+=("$rec")
+    done
+  else
+    FLAGS=()
+    LIST="${DDD17_RECORDINGS:-$ROOT_DIR/pipelines/ddd17_recordings.csv}"
+    [ -f "$LIST" ] || { echo "Error: $LIST: missing (lines '<recording>,<label>')" >&2; exit 1; }
+    while IFS=, read -r name label; do
+      case "$name" in ""|"#"*) continue ;; esac
+      f="$ROOT/$name.hdf5"; [ -f "$f" ] || f="$ROOT/${name}_export.hdf5"
+      [ -f "$f" ] || { echo "Error: $ROOT/$name.hdf5: missing (listed in $LIST)" >&2; exit 1; }
+      rec="$OUT/recordings/$label-$name.h5"
+      [ -f "$rec" ] || evprep convert ddd17 "$f" -o "$rec" -q
+      recs+=("$rec")
+    done < "$LIST"
+  fi
   split_once "$SHARDS" "$ROOT_DIR/pipelines/ddd17.toml" "${recs[@]}" -- ${FLAGS[@]+"${FLAGS[@]}"}
 fi
 phi="$(python -c "import json, sys; print(json.load(open(sys.argv[1]))['thresholds']['phi_m'])" "$SHARDS/manifest.json")"

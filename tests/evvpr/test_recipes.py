@@ -1,16 +1,21 @@
-"""The experiment recipes (pipelines/recipes/): the two ablations run end to end at the tiny CI size; every
-recipe is valid bash and refuses a missing dataset folder with one line."""
+"""The experiment recipes (pipelines/recipes/): every recipe runs end to end at the tiny CI size on synthetic
+data, and the tests check what each produced (the ablations' networks really differ, the frame baseline's
+network took frames, the RobotCar day/night models trained on the intended traversals, the DDD17 transfer
+used φ = 60 m); every recipe is valid bash and refuses a missing dataset folder with one line."""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
+import tomllib
 from pathlib import Path
 
 import pandas as pd
 import pytest
 
-RECIPES = Path(__file__).resolve().parents[2] / "pipelines" / "recipes"
+ROOT = Path(__file__).resolve().parents[2]
+RECIPES = ROOT / "pipelines" / "recipes"
 ALL = ["mvsec.sh", "robotcar.sh", "transfer_ddd17.sh", "ablation_representation.sh", "ablation_backbone.sh"]
 
 
@@ -55,3 +60,77 @@ def test_ablations_at_tiny_size(tmp_path: Path):
         assert (out / f"{prefix}.md").read_text().startswith("**Recall@1 (%), φ = 20 m**")
         assert (out / f"{prefix}.png").stat().st_size > 5000
         assert result.stdout.splitlines()[-1].startswith(f"wrote {out}/{prefix}.csv")
+    # the runs really differ: the configured representation / backbone, and the network built from it
+    # (first convolution's input channels = the representation's channels; EST C = 5 in tiny.toml)
+    reps = {name: _model(tmp_path / "ablation-representation" / "runs" / f"repr-{name}") for name in
+            ("ef", "evg", "4ch", "est")}
+    assert {n: (m["representation"], m["first_conv_in"]) for n, m in reps.items()} == {
+        "ef": ("ef", 2), "evg": ("evg", 5), "4ch": ("4ch", 4), "est": ("est", 10)}
+    backbones = {name: _model(tmp_path / "ablation-backbone" / "runs" / f"backbone-{name}") for name in
+                 ("vgg16", "alexnet", "resnet18", "resnet34", "resnet50")}
+    assert {n: m["backbone"] for n, m in backbones.items()} == {n: n for n in backbones}
+    assert len({m["parameters"] for m in backbones.values()}) == 5  # five different networks
+    assert all(m["representation"] == "est" for m in backbones.values())
+
+
+def _model(run: Path) -> dict:
+    """What a run was configured with and what its checkpoint holds."""
+    import torch
+
+    config = tomllib.loads((run / "config.toml").read_text())["model"]
+    state = torch.load(run / "last.pt", weights_only=True)["model"]
+    first = next(v for k, v in state.items() if k.startswith("backbone.") and v.ndim == 4)
+    return {**config, "first_conv_in": int(first.shape[1]), "parameters": sum(v.numel() for v in state.values())}
+
+
+def _run(recipe: str, *args: str, **env: str) -> subprocess.CompletedProcess:
+    result = subprocess.run(["bash", str(RECIPES / recipe), *args], env=_env(**env), capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return result
+
+
+@pytest.mark.slow
+def test_mvsec_at_tiny_size(tmp_path: Path):
+    """Event-VPR, NetVLAD on frames and SeqSLAM on the same queries; the frame baseline's network took the
+    shards' intensity frames (one input channel, representation frames)."""
+    out = tmp_path / "mvsec"
+    _run("mvsec.sh", "--tiny", str(out))
+    table = pd.read_csv(out / "table3-mvsec.csv", index_col=0)
+    assert list(table.index) == ["Event-VPR", "NetVLAD", "SeqSLAM"]
+    assert list(table.columns) == ["trav0", "trav1", "all"]
+    frames, events = _model(out / "runs" / "netvlad-frames"), _model(out / "runs" / "event-vpr")
+    assert (frames["representation"], frames["first_conv_in"]) == ("frames", 1)
+    assert (events["representation"], events["first_conv_in"]) == ("est", 10)
+    assert json.loads((out / "tiny" / "shards" / "manifest.json").read_text())["has_frames"]
+
+
+@pytest.mark.slow
+def test_robotcar_and_transfer_at_tiny_size(tmp_path: Path):
+    """Three tiny traversals stand in for sun/cloud, rain and night: the day model trains on sun_cloud only,
+    the night model on night only, both are tested on the all-traversal test split (unseen rain included);
+    the transfer tests the `all` model on another world with φ = 60 m, every bin a test bin."""
+    out = tmp_path / "robotcar"
+    result = _run("robotcar.sh", "--tiny", str(out))
+    assert "day model trains on: sun_cloud-trav0 \n" in result.stdout
+    assert "night model trains on: night-trav2 \n" in result.stdout
+
+    def recordings(shards: str) -> list[str]:
+        manifest = json.loads((out / shards / "manifest.json").read_text())
+        return sorted(r["name"] for r in manifest["recordings"])
+
+    assert recordings("shards-all") == ["night-trav2", "rain-trav1", "sun_cloud-trav0"]
+    assert recordings("shards-day") == ["sun_cloud-trav0"] and recordings("shards-night") == ["night-trav2"]
+    models = pd.read_csv(out / "robotcar-models.csv", index_col=0)
+    assert list(models.index) == ["All", "Day", "Night"]
+    assert list(models.columns) == ["night", "rain", "sun_cloud", "all"]
+    day = json.loads((out / "runs" / "day-only-on-all" / "recalls.json").read_text())
+    assert {r["recording"] for r in day["rows"]} == {"night-trav2", "rain-trav1", "sun_cloud-trav0", "all"}
+    assert list(pd.read_csv(out / "table3-robotcar.csv", index_col=0).index) == ["Event-VPR", "NetVLAD", "SeqSLAM"]
+
+    transfer = tmp_path / "transfer"
+    _run("transfer_ddd17.sh", "--tiny", str(transfer), ROBOTCAR_RUN=str(out / "runs" / "all"))
+    manifest = json.loads((transfer / "shards" / "manifest.json").read_text())
+    assert manifest["thresholds"]["phi_m"] == 60.0
+    recalls = json.loads((transfer / "runs" / "robotcar-on-ddd17" / "recalls.json").read_text())
+    assert recalls["phi_m"] == 60.0
+    assert (transfer / "transfer-ddd17.md").read_text().startswith("**Recall@1 (%), φ = 60 m**")
