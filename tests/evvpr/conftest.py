@@ -8,8 +8,8 @@ import pytest
 
 try:
     import torch
-except ImportError:  # the trainer's dependencies are the `train` extra: without them there is nothing to test
-    collect_ignore_glob = ["test_*.py"]
+except ImportError:  # the `train` extra is missing: each test module that needs torch reports itself skipped
+    torch = None  # (pytest.importorskip at its top), so nothing is dropped silently
 
 
 @pytest.fixture(scope="session")

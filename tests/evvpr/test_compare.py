@@ -85,6 +85,7 @@ def test_refusals(tmp_path: Path):
 def test_netvlad_on_frames_against_events_and_seqslam(tiny_shards: Path, tmp_path: Path):
     """The Table 3 comparison on the tiny dataset: Event-VPR (EST), NetVLAD on the shards' intensity frames
     (the same network with the frames representation), SeqSLAM; same queries, same φ."""
+    pytest.importorskip("torch", reason="training needs the `train` extra (torch, torchvision, faiss)")
     runner = CliRunner()
     tiny_toml = str(Path(__file__).parents[2] / "pipelines" / "tiny.toml")
     short = ["--config", tiny_toml, "--set", "train.max_steps=2", "--set", "train.epochs=1", "--set",

@@ -1,9 +1,11 @@
-import numpy as np
 import pytest
-import torch
 
-from evprep.shards import ShardSet
-from evvpr.data import (
+torch = pytest.importorskip("torch", reason="the trainer's tests need the `train` extra (torch, torchvision, faiss)")
+
+import numpy as np  # noqa: E402
+
+from evprep.shards import ShardSet  # noqa: E402
+from evvpr.data import (  # noqa: E402
     Augment,
     Sample,
     ShardDataset,

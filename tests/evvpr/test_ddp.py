@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
-import csv
-import os
-import subprocess
-import sys
-from pathlib import Path
-
-import numpy as np
 import pytest
 
-from evvpr.checkpoint import checkpoint_config, load_checkpoint
+torch = pytest.importorskip("torch", reason="the trainer's tests need the `train` extra (torch, torchvision, faiss)")
+
+import csv  # noqa: E402
+import os  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from evvpr.checkpoint import checkpoint_config, load_checkpoint  # noqa: E402
 
 TINY = str(Path(__file__).resolve().parents[2] / "pipelines" / "tiny.toml")
 SETTINGS = ["train.epochs=1", "train.queries_per_epoch=8", "mining.cache_refresh=8", "train.batch_size=1",

@@ -1,12 +1,14 @@
 """CUDA paths (AMP, device placement); skipped without a GPU."""
 
-from pathlib import Path
-
 import pytest
-import torch
-from click.testing import CliRunner
 
-from evvpr.cli import main
+torch = pytest.importorskip("torch", reason="the trainer's tests need the `train` extra (torch, torchvision, faiss)")
+
+from pathlib import Path  # noqa: E402
+
+from click.testing import CliRunner  # noqa: E402
+
+from evvpr.cli import main  # noqa: E402
 
 pytestmark = [pytest.mark.gpu, pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")]
 TINY = str(Path(__file__).resolve().parents[2] / "pipelines" / "tiny.toml")

@@ -1,9 +1,10 @@
-import math
-
 import pytest
-import torch
 
-from evvpr.losses import batch_loss, descriptor_distance, triplet_ranking_loss
+torch = pytest.importorskip("torch", reason="the trainer's tests need the `train` extra (torch, torchvision, faiss)")
+
+import math  # noqa: E402
+
+from evvpr.losses import batch_loss, descriptor_distance, triplet_ranking_loss  # noqa: E402
 
 
 def test_triplet_loss_by_hand():

@@ -1,16 +1,18 @@
-import math
-
-import numpy as np
 import pytest
-import torch
-import torchvision
 
-from evprep.errors import ConfigError
-from evvpr.batch import EventBatch
-from evvpr.config import ModelConfig
-from evvpr.models import EventVPRNet, NetVLAD, build_backbone
+torch = pytest.importorskip("torch", reason="the trainer's tests need the `train` extra (torch, torchvision, faiss)")
 
-from .conftest import events
+import math  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torchvision  # noqa: E402
+
+from evprep.errors import ConfigError  # noqa: E402
+from evvpr.batch import EventBatch  # noqa: E402
+from evvpr.config import ModelConfig  # noqa: E402
+from evvpr.models import EventVPRNet, NetVLAD, build_backbone  # noqa: E402
+
+from .conftest import events  # noqa: E402
 
 
 def test_netvlad_shape_and_norms():

@@ -4,16 +4,19 @@ precision–recall measures (curve, AUC, recall at 100 % precision), through `ev
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
-import numpy as np
-import pandas as pd
 import pytest
-from click.testing import CliRunner
 
-from evvpr.cli import main
-from evvpr.evaluate import evaluate_protocol, precision_recall, same_recording_within, search_database
+torch = pytest.importorskip("torch", reason="the trainer's tests need the `train` extra (torch, torchvision, faiss)")
+
+import json  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+from click.testing import CliRunner  # noqa: E402
+
+from evvpr.cli import main  # noqa: E402
+from evvpr.evaluate import evaluate_protocol, precision_recall, same_recording_within, search_database  # noqa: E402
 
 
 def test_same_recording_within_by_hand():

@@ -1,9 +1,12 @@
 """Recall@N on cases whose answer is known, including ties and queries without a true positive."""
 
-import numpy as np
 import pytest
 
-from evvpr.evaluate import rank_database, recall_at_n, recall_table
+torch = pytest.importorskip("torch", reason="the trainer's tests need the `train` extra (torch, torchvision, faiss)")
+
+import numpy as np  # noqa: E402
+
+from evvpr.evaluate import rank_database, recall_at_n, recall_table  # noqa: E402
 
 
 def test_recall_at_n_by_hand():

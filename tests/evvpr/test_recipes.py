@@ -15,6 +15,7 @@ import pandas as pd
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
+NEEDS_TORCH = "the recipes train networks: they need the `train` extra (torch, torchvision, faiss)"
 RECIPES = ROOT / "pipelines" / "recipes"
 ALL = ["mvsec.sh", "robotcar.sh", "transfer_ddd17.sh", "ablation_representation.sh", "ablation_backbone.sh"]
 
@@ -41,6 +42,7 @@ def test_recipe_is_valid_bash_and_checks_its_root(name: str, tmp_path: Path):
 def test_ablations_at_tiny_size(tmp_path: Path):
     """Both ablation recipes with --tiny on one small tiny dataset: every representation / backbone is
     trained and evaluated, and the tables and charts are written."""
+    pytest.importorskip("torch", reason=NEEDS_TORCH)
     from evprep.synth.tiny import make_tiny_dataset
 
     shards = make_tiny_dataset(tmp_path / "tiny", laps=0.5)
@@ -93,6 +95,7 @@ def _run(recipe: str, *args: str, **env: str) -> subprocess.CompletedProcess:
 def test_mvsec_at_tiny_size(tmp_path: Path):
     """Event-VPR, NetVLAD on frames and SeqSLAM on the same queries; the frame baseline's network took the
     shards' intensity frames (one input channel, representation frames)."""
+    pytest.importorskip("torch", reason=NEEDS_TORCH)
     out = tmp_path / "mvsec"
     _run("mvsec.sh", "--tiny", str(out))
     table = pd.read_csv(out / "table3-mvsec.csv", index_col=0)
@@ -109,6 +112,7 @@ def test_robotcar_and_transfer_at_tiny_size(tmp_path: Path):
     """Three tiny traversals stand in for sun/cloud, rain and night: the day model trains on sun_cloud only,
     the night model on night only, both are tested on the all-traversal test split (unseen rain included);
     the transfer tests the `all` model on another world with φ = 60 m, every bin a test bin."""
+    pytest.importorskip("torch", reason=NEEDS_TORCH)
     out = tmp_path / "robotcar"
     result = _run("robotcar.sh", "--tiny", str(out))
     assert "day model trains on: sun_cloud-trav0 \n" in result.stdout

@@ -2,11 +2,13 @@
 time channels sit at t = 0, 0.5, 1)."""
 
 import pytest
-import torch
 
-from evvpr.batch import EventBatch
-from evvpr.config import ModelConfig
-from evvpr.representations import (
+torch = pytest.importorskip("torch", reason="the trainer's tests need the `train` extra (torch, torchvision, faiss)")
+
+
+from evvpr.batch import EventBatch  # noqa: E402
+from evvpr.config import ModelConfig  # noqa: E402
+from evvpr.representations import (  # noqa: E402
     EST,
     EventFrame,
     EventVoxelGrid,
@@ -16,10 +18,10 @@ from evvpr.representations import (
     InputTransform,
     build_representation,
 )
-from evvpr.representations.est import KernelMLP, fit_trilinear
-from evvpr.representations.grid import trilinear_kernel
+from evvpr.representations.est import KernelMLP, fit_trilinear  # noqa: E402
+from evvpr.representations.grid import trilinear_kernel  # noqa: E402
 
-from .conftest import events
+from .conftest import events  # noqa: E402
 
 SENSOR = (4, 3)  # width, height
 # ON at (x=1, y=2) t=0.25 in bin 0; OFF at the same pixel t=0.75 in bin 0; ON at (3, 0) t=1 in bin 2.

@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
-import numpy as np
 import pytest
-from click.testing import CliRunner
 
-from evprep.shards import ShardSet
-from evvpr.baselines.seqslam import (
+torch = pytest.importorskip("torch", reason="the trainer's tests need the `train` extra (torch, torchvision, faiss)")
+
+import json  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+from click.testing import CliRunner  # noqa: E402
+
+from evprep.shards import ShardSet  # noqa: E402
+from evvpr.baselines.seqslam import (  # noqa: E402
     SeqSLAMConfig,
     area_matrix,
     downsample,
@@ -18,8 +21,8 @@ from evvpr.baselines.seqslam import (
     patch_normalise,
     seqslam_rank,
 )
-from evvpr.baselines.seqslam_eval import continuous_segments
-from evvpr.cli import main
+from evvpr.baselines.seqslam_eval import continuous_segments  # noqa: E402
+from evvpr.cli import main  # noqa: E402
 
 
 def test_downsample_is_block_mean():

@@ -3,17 +3,19 @@ the run directory's contents and the CLI's refusals."""
 
 from __future__ import annotations
 
-import csv
-import json
-from pathlib import Path
-
-import h5py
 import pytest
-import torch
-from click.testing import CliRunner
 
-from evvpr.checkpoint import load_checkpoint
-from evvpr.cli import main
+torch = pytest.importorskip("torch", reason="the trainer's tests need the `train` extra (torch, torchvision, faiss)")
+
+import csv  # noqa: E402
+import json  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import h5py  # noqa: E402
+from click.testing import CliRunner  # noqa: E402
+
+from evvpr.checkpoint import load_checkpoint  # noqa: E402
+from evvpr.cli import main  # noqa: E402
 
 TINY = str(Path(__file__).resolve().parents[2] / "pipelines" / "tiny.toml")
 # smaller than tiny.toml: 2 epochs × 8 queries, cache refreshed every 4 queries → 2 chunks per epoch
