@@ -8,9 +8,11 @@ bins on a street-grid drive with revisits; baseline: the same buffer computed by
 training bin against every test bin, numpy blocks), the obvious O(n²) method, measured at the sizes it
 can finish. Time per bin that stays flat from 10⁴ to 10⁶ means the split is not quadratic.
 
-Part 2, random reads of 20,000-event bins through ``ShardSet.read_bin`` (one process, warm page cache)
-for each shard codec; baseline: the same bins read from a recording file (the default codec) with
-``Recording.events_at``, which is what a trainer without shards would do.
+Part 2, random reads of 20,000-event bins through ``ShardSet.read_bin`` (one process, warm page cache);
+baseline: the same bins read from a recording file with ``Recording.events_between``, which is what a
+trainer without shards would do. Reported in two steps, so that the layout and the codec are not mixed up:
+the shard layout against the recording **with the same codec** (the recording's default, blosc-lz4), then
+the codec gain, each other shard codec against shards with that default codec.
 """
 
 from __future__ import annotations
@@ -121,7 +123,8 @@ def bench_reader(n_bins: int, events_per_bin: int, reads: int) -> None:
                 rec.events_between(int(i) * 50_000, (int(i) + 1) * 50_000)
             base = reads / (time.perf_counter() - t0)
         print(f"{'baseline: Recording.events_between (' + DEFAULT_CODEC + ')':<48} {base:10,.0f} bins/s")
-        for codec in ("none", "lzf", "blosc-lz4"):
+        rates: dict[str, float] = {}
+        for codec in (DEFAULT_CODEC, "none", "lzf"):
             directory = Path(tmp) / codec
             write_bench_shards(directory, n_bins, events_per_bin, codec)
             size = (directory / "train/shard-00000.h5").stat().st_size / 1e6
@@ -130,9 +133,13 @@ def bench_reader(n_bins: int, events_per_bin: int, reads: int) -> None:
             t0 = time.perf_counter()
             for i in order:
                 ds.read_bin(int(i))
-            rate = reads / (time.perf_counter() - t0)
+            rates[codec] = reads / (time.perf_counter() - t0)
             ds.close()
-            print(f"{'ShardSet.read_bin, shard codec ' + codec:<48} {rate:10,.0f} bins/s  {rate / base:6.1f}x  "
+            if codec == DEFAULT_CODEC:  # like for like: same codec as the recording, only the layout differs
+                note = f"{rates[codec] / base:6.1f}x the recording (same codec: the layout's gain)"
+            else:
+                note = f"{rates[codec] / rates[DEFAULT_CODEC]:6.1f}x shards in {DEFAULT_CODEC} (the codec's gain)"
+            print(f"{'ShardSet.read_bin, shard codec ' + codec:<48} {rates[codec]:10,.0f} bins/s  {note}  "
                   f"({size:,.0f} MB)")
 
 
