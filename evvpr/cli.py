@@ -72,19 +72,30 @@ def train(shards: Path, run_dir: Path, config_file: Path | None, overrides: tupl
 @click.option("--no-positive", type=click.Choice(["keep", "drop"]),
               help="Queries without a database bin within φ: keep as misses or drop (default: the run's).")
 @click.option("--batch-size", type=click.IntRange(min=1), help="Bins per forward pass.")
+@click.option("--database", type=click.Choice(["union", "per-recording"]), default="union", show_default=True,
+              help="Retrieve among the whole split's database, or among the query recording's own database bins.")
+@click.option("--exclude-same-recording", "exclude_s", type=click.FloatRange(min=0), metavar="SECONDS",
+              help="Also report recalls with the database bins of the query's own recording within ±SECONDS "
+                   "excluded (beside the paper's protocol).")
 @device_option
 @quiet_option
 def eval_cmd(run: Path, shards: Path, split: str, out_dir: Path | None, phi: float | None, no_positive: str | None,
-             batch_size: int | None, device: str, quiet: bool) -> None:
-    """Recall@N of a trained run (RUN directory or checkpoint file) on a split of SHARDS."""
+             batch_size: int | None, database: str, exclude_s: float | None, device: str, quiet: bool) -> None:
+    """Recall@N, PR-AUC and R@100P of a trained run (RUN directory or checkpoint file) on a split of SHARDS."""
     from evvpr.evaluate import evaluate_run
 
     if phi is not None and phi <= 0:
         raise ConfigError(f"--phi must be positive, got {phi}")
     with advice():
         evaluation = evaluate_run(run, shards, split, out_dir=out_dir, phi_m=phi, no_positive=no_positive,
-                                  batch_size=batch_size, device_name=device, progress=not quiet)
+                                  batch_size=batch_size, device_name=device, progress=not quiet,
+                                  database=database, exclude_same_recording_s=exclude_s)
+    if len(evaluation.protocols) > 1:
+        click.echo(f"-- {evaluation.protocols[0].name}")
     echo_recalls(evaluation.recalls, f"{evaluation.checkpoint} on {split}", evaluation.out_dir)
+    for result in evaluation.protocols[1:]:
+        click.echo(f"-- {result.name}")
+        click.echo(result.table.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
 
 
 @main.command()

@@ -35,6 +35,9 @@ class ModelConfig:
     # "table" (fast, interpolated MLP table) or "direct" (MLP per event and channel)
     est_kernel: Literal["table", "direct"] = "table"
     est_table_size: int = 256  # table entries per channel spacing 1/(C-1) of the fast EST (see est.py)
+    # what an event adds to the EST grid: "reference" = t·k(t − t_n) into 2C polarity planes (the EST code)
+    # [ref]; "paper" = p·k(t − t_n), p = ±1, into C channels (the paper's eq. 5)
+    est_measure: Literal["paper", "reference"] = "reference"
     # Input geometry: "reference" = the EST reference (centre square crop, nearest resize to 224×224);
     # otherwise ("custom") crop ("none", "center-square" or "WxH", centred) then resize ("none" or "WxH").
     input: Literal["reference", "custom"] = "reference"
@@ -48,6 +51,8 @@ class ModelConfig:
     backbone_cut: Literal["layer4", "layer3"] = "layer4"
     weights: str = ""  # local torchvision state_dict file; empty = random init (weights=None)
     clusters: int = 64  # NetVLAD K [ref]
+    # NetVLAD soft assignment: "paper" = eq. 7 (bias, w = 2αc, b = −α‖c‖²); "v1" = no bias, w = α·c/‖c‖ [ref]
+    netvlad_init: Literal["paper", "v1"] = "v1"
 
     def __post_init__(self) -> None:
         check_fields(self, self.SECTION)
