@@ -446,9 +446,9 @@ def semantic_cases() -> list[Case]:
         Case("split TOML not UTF-8", "encoding", split_config(b"cell_m = 100\n# \xff\xfe\n"),
              Expect(ERROR, message="not UTF-8")),
         Case("split TOML min_speed_mps = nan", "value", split_config(b"min_speed_mps = nan\n"),
-             Expect(ERROR, message="min_speed_mps must be a finite number")),
+             Expect(ERROR, message="min_speed_mps: must be a finite number")),
         Case("split TOML shard_mb = inf", "value", split_config(b"shard_mb = inf\n"),
-             Expect(ERROR, message="shard_mb must be a finite number")),
+             Expect(ERROR, message="shard_mb: must be a finite number")),
         Case("split TOML shard_bins = -5", "value", split_config(b"shard_bins = -5\n"),
              Expect(ERROR, message="shard_bins and shard_mb must be positive")),
     ]
