@@ -12,12 +12,15 @@ from typing import Any, TypeVar
 import click
 
 from evprep.cli.common import (
+    TimeOffset,
+    TimeOffsetValue,
     compression_option,
     existing_file,
     frames_option,
     output_option,
     overwrite_option,
     quiet_option,
+    warn_bare_time_offset,
 )
 from evprep.errors import ConfigError, EvprepError
 
@@ -161,15 +164,16 @@ def gps_options(f: F) -> F:
               help="CSV with timestamp_us,latitude,longitude or timestamp_us,easting,northing (events' clock).")
 @gps_options
 @click.option("--sensor-size", help="WIDTHxHEIGHT (default: DSEC 640x480, v2e 346x260 or its frames' size).")
-@click.option("--time-offset", type=int, default=None,
-              help="µs added to the event times (default: DSEC's /t_offset; 0 for v2e).")
+@click.option("--time-offset", type=TimeOffset(bare_unit="us"), default=None,
+              help="Added to the event times, with a unit: 2.5s, 40ms, 1700000000000000us (a bare number is µs, "
+                   "as before units; default: DSEC's /t_offset, 0 for v2e).")
 @frames_option
 @compression_option
 @overwrite_option
 @quiet_option
 def convert_h5(file: Path, output: Path, poses: Path | None, gps: Path | None, gps_topic: str | None,
-               gps_offset: float | None, sensor_size: str | None, time_offset: int | None, frames: bool,
-               compression: str, overwrite: bool, quiet: bool) -> None:
+               gps_offset: float | None, sensor_size: str | None, time_offset: TimeOffsetValue | None,
+               frames: bool, compression: str, overwrite: bool, quiet: bool) -> None:
     """Convert an event HDF5 file: DSEC layout or v2e --dvs_h5 output (detected)."""
     from evprep.convert import convert as run_convert
     from evprep.sources.gps_files import aligned_gps_track
@@ -181,9 +185,11 @@ def convert_h5(file: Path, output: Path, poses: Path | None, gps: Path | None, g
     if gps is None and (gps_topic is not None or gps_offset is not None):
         raise ConfigError("--gps-topic and --gps-offset need --gps")
     existing_file(file, "event .h5 file")
+    warn_bare_time_offset(time_offset)
     if poses is not None:  # a --gps file or ROS2 bag folder is checked by its reader
         existing_file(poses, "pose .csv file")
-    source = H5EventsSource(file, poses, sensor_size=size, time_offset_us=time_offset)
+    source = H5EventsSource(file, poses, sensor_size=size,
+                            time_offset_us=None if time_offset is None else int(time_offset))
     try:
         if gps is not None:
             absolute = source.absolute_time or time_offset is not None
@@ -203,15 +209,16 @@ def convert_h5(file: Path, output: Path, poses: Path | None, gps: Path | None, g
 @click.argument("file", type=click.Path(path_type=Path))
 @output_option("Recording file to write (.h5).")
 @gps_options
-@click.option("--time-offset", type=float, default=None,
-              help="Seconds added to the event times (e.g. the Unix time of a RAW file's start).")
+@click.option("--time-offset", type=TimeOffset(bare_unit="s"), default=None,
+              help="Added to the event times (e.g. the Unix time of a RAW file's start): seconds, or with a unit "
+                   "(2.5s, 40ms, 1700000000000000us).")
 @click.option("--width", type=int, default=None, help="Sensor width in pixels, when the header has none.")
 @click.option("--height", type=int, default=None, help="Sensor height in pixels, when the header has none.")
 @compression_option
 @overwrite_option
 @quiet_option
 def convert_events(file: Path, output: Path, gps: Path | None, gps_topic: str | None, gps_offset: float | None,
-                   time_offset: float | None, width: int | None, height: int | None, compression: str,
+                   time_offset: TimeOffsetValue | None, width: int | None, height: int | None, compression: str,
                    overwrite: bool, quiet: bool) -> None:
     """Convert an event-camera file (AEDAT4, Prophesee RAW EVT2/EVT3 or DAT, Event Stream .es, CSV) with a GPS log."""
     from evprep.convert import convert as run_convert
@@ -220,7 +227,7 @@ def convert_events(file: Path, output: Path, gps: Path | None, gps_topic: str | 
     size = sensor_size_option(width, height)
     existing_file(file, "event file")
     source = open_camera_file(file, gps=gps, gps_topic=gps_topic, gps_offset_s=gps_offset,
-                              time_offset_s=time_offset, sensor_size=size)
+                              time_offset_s=None if time_offset is None else int(time_offset) / 1e6, sensor_size=size)
     files = [file] + ([gps] if gps else [])
     summary = run_convert(source, output, frames=False, codec=compression, overwrite=overwrite,
                           progress=not quiet, source_files=files, report_overlap=True)
@@ -228,7 +235,7 @@ def convert_events(file: Path, output: Path, gps: Path | None, gps_topic: str | 
     w, h = source.sensor_size
     click.echo(f"  {KIND_NAMES[source.kind]}, sensor {w}x{h} (from the {source.sensor_size_source}), "
                f"{'absolute' if source.absolute_time else 'relative'} times"
-               + (f" shifted by {time_offset:+g} s" if time_offset is not None else ""))
+               + (f" shifted by {int(time_offset) / 1e6:+g} s" if time_offset is not None else ""))
     info = source.gps_info
     click.echo(f"  GPS {info['kind'].upper()}{' ' + info['topic'] if info['topic'] else ''}: {info['alignment']}")
 

@@ -189,3 +189,36 @@ def test_every_real_camera_file_converts_with_the_real_navsatfix_bag(in_tmp, nam
     assert out.splitlines()[-1] == f"  GPS BAG /fix: --gps-offset {offset_s:+.6f} s"
     with open_recording("out.h5") as rec:
         assert rec.n_events == count and len(rec.poses()) == 989
+
+
+def test_time_offset_takes_a_unit_in_both_commands(in_tmp):
+    events = in_tmp / "ev.csv"
+    events.write_text("t,x,y,p\n" + "".join(f"{t},{t % 8},{t % 6},{t % 2}\n" for t in range(0, 2_000_000, 1000)))
+    gps = in_tmp / "gps.csv"
+    gps.write_text("t_us,lat,lon\n0,60.0,30.0\n1000000,60.0001,30.0\n2500000,60.0002,30.0\n")
+    spans = {}
+    for offset in ("2.5", "2.5s", "2500ms", "2500000us"):  # a bare number is seconds for convert events
+        code, out = run("convert", "events", events, "--gps", gps, "--gps-offset", "2.5", "--width", "8",
+                        "--height", "6", "--time-offset", offset, "-o", "out.h5", "-q", "--overwrite")
+        assert code == 0, out
+        assert "  CSV text, sensor 8x6 (from the options), relative times shifted by +2.5 s" in out.splitlines()
+        spans[offset] = open_recording(in_tmp / "out.h5").time_range()
+    assert set(spans.values()) == {(2_500_000, 4_499_000)}
+    code, out = run("convert", "events", events, "--gps", gps, "--time-offset", "2.5h", "-o", "x.h5")
+    assert code == 2 and ("Invalid value for '--time-offset': '2.5h' is not a time offset; expected a number with "
+                          "a unit, e.g. 2.5s, 40ms or 1700000000000000us") in out
+
+
+def test_convert_h5_time_offset_with_a_unit_and_the_old_bare_microseconds(in_tmp):
+    code, out = run("convert", "events", real_file(AEDAT4), "--gps", real_file(NMEA), "--gps-offset", GPS_OFFSET_S,
+                    "-o", "rec.h5", "-q")
+    assert code == 0, out
+    for offset, note in (("1605537493s", False), ("1605537493000ms", False), ("1605537493000000", True)):
+        result = CliRunner().invoke(main, ["convert", "h5", "rec.h5", "--gps", str(real_file(NMEA)), "--gps-offset",
+                                           str(GPS_OFFSET_S), "--time-offset", offset, "-o", "again.h5", "-q",
+                                           "--overwrite"])
+        assert result.exit_code == 0, result.output
+        assert open_recording(in_tmp / "again.h5").time_range()[0] == 1_605_537_493_000_000  # its times start at 0
+        expected = ("Note: --time-offset 1605537493000000 is read as µs (a bare number's old meaning in convert h5); "
+                    "write 1605537493000000us or 1605537493s to be explicit (seconds, as in convert events)\n")
+        assert (expected in result.output) is note
