@@ -31,6 +31,7 @@ import numpy as np
 from evprep.errors import ConfigError, FormatError, SourceError
 from evprep.events import EventChunk
 from evprep.geo import PoseTrack
+from evprep.recording import EVENT_CHUNK_ELEMENTS
 from evprep.sources.base import Frame
 
 AEDAT4_MAGIC = b"#!AER-DAT4.0"
@@ -38,9 +39,10 @@ ES_MAGIC = b"Event Stream"
 EVT_VERSIONS = {"2.0": "evt2", "2.1": "evt2.1", "3.0": "evt3"}
 EVT_WORD_BYTES = {"evt2": 4, "evt2.1": 8, "evt3": 2}
 HEADER_SCAN_BYTES = 1 << 16
-#: Packets are gathered into chunks of about this many events: big enough for numpy, small enough that the
-#: arrays stay in cache and are not re-faulted from the OS each time (measured: ~8 % faster than 1 M on EVT2).
-GATHER_EVENTS = 1 << 18
+#: Packets are gathered into chunks of this many events: big enough for numpy, small enough that the arrays
+#: stay in cache and are not re-faulted from the OS each time (measured: ~8 % faster than 1 M on EVT2), and
+#: exactly the recording's HDF5 chunk, so the writer stores each chunk without regrouping it.
+GATHER_EVENTS = EVENT_CHUNK_ELEMENTS
 KIND_NAMES = {
     "aedat4": "AEDAT 4.0", "evt2": "Prophesee RAW EVT 2.0", "evt2.1": "Prophesee RAW EVT 2.1",
     "evt3": "Prophesee RAW EVT 3.0", "dat": "Prophesee DAT", "es": "Event Stream", "csv": "CSV text",
@@ -231,35 +233,45 @@ class CameraFileSource:
 
     # -- events -------------------------------------------------------------------------------------
     def events(self, chunk: int = 1_000_000) -> Iterator[EventChunk]:
-        """Chunks of at most about ``chunk`` events (the decoder's packets gathered, one numpy pass per chunk)."""
-        pending: list[np.ndarray] = []
-        pending_n = 0
-        gather = min(chunk, GATHER_EVENTS)
+        """Chunks of ``min(chunk, GATHER_EVENTS)`` events (the last shorter), fewer where some fall outside.
+
+        The decoder's packets are copied field by field straight into the chunk's arrays (one copy, t widened
+        to int64 on the way), splitting a packet at a chunk's end. Exact sizes matter downstream: the recording
+        writer flushes whole HDF5 chunks of the same size, so a chunk that is exactly one of them is written
+        as it is instead of being concatenated with a remainder first (measured, bench_events.py).
+        """
+        size = min(chunk, GATHER_EVENTS)
+        buffer = self._new_buffer(size)
+        filled = 0
         for packet in self._packets():
-            if len(packet):
-                pending.append(packet)
-                pending_n += len(packet)
-            if pending_n >= gather:
-                yield self._to_chunk(pending)
-                pending, pending_n = [], 0
-        if pending:
-            yield self._to_chunk(pending)
+            start, n = 0, len(packet)
+            while start < n:
+                take = min(size - filled, n - start)
+                piece = packet[start : start + take]
+                for name, column in zip(("t", "x", "y", "on"), buffer, strict=True):
+                    np.copyto(column[filled : filled + take], piece[name], casting="unsafe")
+                filled += take
+                start += take
+                if filled == size:
+                    yield self._to_chunk(*buffer)
+                    buffer, filled = self._new_buffer(size), 0
+        if filled:
+            yield self._to_chunk(*(column[:filled] for column in buffer))
 
-    def _to_chunk(self, packets: list[np.ndarray]) -> EventChunk:
-        # One gather per field straight into the evprep dtype (t widened to int64 while copying).
-        def col(name: str, dtype: Any) -> np.ndarray:
-            return np.concatenate([p[name] for p in packets], dtype=dtype, casting="unsafe")
+    def _new_buffer(self, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Fresh t, x, y, p arrays (fresh each time: evprep never changes a chunk it has passed on)."""
+        y_dtype = np.int64 if self.kind == "es" else np.uint16  # Event Stream rows are flipped, may go below 0
+        return np.empty(size, np.int64), np.empty(size, np.uint16), np.empty(size, y_dtype), np.empty(size, np.uint8)
 
-        t = col("t", np.int64)
+    def _to_chunk(self, t: np.ndarray, x: np.ndarray, y: np.ndarray, p: np.ndarray) -> EventChunk:
         if self.time_offset_us:
             t += self.time_offset_us
-        x, y, p = col("x", np.uint16), col("y", np.int64 if self.kind == "es" else np.uint16), col("on", np.uint8)
         if self.kind == "es":
             y = (self.sensor_size[1] - 1) - y  # Event Stream rows count from the bottom
         self.events_read += len(t)
         width, height = self.sensor_size
         # Two reductions settle the common case; the mask is built only when something is outside.
-        if len(t) and (x.max() >= width or y.max() >= height or y.min() < 0):
+        if len(t) and (x.max() >= width or y.max() >= height or (self.kind == "es" and y.min() < 0)):
             inside = (x < width) & (y < height) & (y >= 0)
             self._counts["events_out_of_bounds"] += int((~inside).sum())
             x, y, t, p = x[inside], y[inside], t[inside], p[inside]

@@ -17,7 +17,9 @@ repeated back to back in time until ``--events`` events, written in each format 
    ``open_camera_file`` + ``convert``: detection, GPS, decode, time-order guard, ms index, blosc-lz4 HDF5
    writes, atomic publish) on the AEDAT4 and EVT3 files and on files 10× longer: M events per CPU second
    and per wall second, and the subprocess's peak RSS. On a shared machine the CPU rate is the one to
-   compare (the wall rate depends on the other jobs).
+   compare (the wall rate depends on the other jobs). With ``--baseline ROOT`` (another checkout, e.g. the
+   commit before a change) each conversion runs first with that checkout's evprep on the same files, so the
+   before/after rates come from the same run and machine state.
 """
 
 from __future__ import annotations
@@ -171,10 +173,11 @@ def child(path: Path, gps: Path, out: Path, codec: str) -> None:
     print(json.dumps({"wall": wall, "cpu": cpu, "peak_mb": peak_mb, "events": summary.events}))
 
 
-def convert_in_child(path: Path, gps: Path, out: Path, codec: str = "blosc-lz4") -> dict[str, float]:
+def convert_in_child(path: Path, gps: Path, out: Path, codec: str = "blosc-lz4", root: Path = ROOT) -> dict[str, float]:
+    """One conversion in a fresh process importing evprep from ``root`` (this checkout or a baseline)."""
     proc = subprocess.run([sys.executable, __file__, "--child", str(path), str(gps), str(out), codec],
                           capture_output=True,
-                          text=True, check=False, env={**os.environ, "PYTHONPATH": str(ROOT)})
+                          text=True, check=False, env={**os.environ, "PYTHONPATH": str(root)})
     if proc.returncode != 0:
         raise SystemExit(f"convert failed: {proc.stdout}{proc.stderr}")
     return json.loads(proc.stdout.splitlines()[-1])  # type: ignore[no-any-return]
@@ -186,6 +189,9 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--out", type=Path, default=Path("/tmp/evprep-bench-events"))
     parser.add_argument("--keep", action="store_true", help="Keep the files (default: delete them at the end).")
+    parser.add_argument("--baseline", type=Path, default=None,
+                        help="Another checkout whose evprep converts the same files first (before/after in one run).")
+    parser.add_argument("--skip-decoders", action="store_true", help="Only the end-to-end conversions.")
     parser.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
@@ -196,7 +202,8 @@ def main() -> None:
     print(f"base: {SAMPLE.name}, {len(base):,} real events, tiled to {args.events:,} (CSV {args.events // 10:,})",
           flush=True)
     paths = write_files(base, args.events, args.out, "1x", ("aedat4", "evt2", "evt3", "es", "csv"))
-    bench_decoders(paths, args.repeat)
+    if not args.skip_decoders:
+        bench_decoders(paths, args.repeat)
     long_paths = write_files(base, 10 * args.events, args.out, "10x", ("aedat4", "evt3"))
     period_s = (int(base["t"][-1]) - int(base["t"][0]) + 1) / 1e6
     gps = args.out / "gps.csv"
@@ -204,13 +211,16 @@ def main() -> None:
     runs = [(kind, tag, path, "blosc-lz4") for kind in ("aedat4", "evt3")
             for tag, path in (("1x", paths[kind]), ("10x", long_paths[kind]))]
     runs.append(("evt3", "10x", long_paths["evt3"], "none"))  # the codec's share of the cost
+    roots = [("baseline", args.baseline.resolve()), ("this", ROOT)] if args.baseline else [("this", ROOT)]
     for kind, tag, path, codec in runs:
-        r = convert_in_child(path, gps, args.out / f"{tag}-{kind}.h5", codec)
-        n = int(r["events"])
-        print(f"convert events {kind:6s} {tag:>3s} {codec:9s} ({path.stat().st_size / 1e6:6.1f} MB, {n:,} events): "
-              f"{n / r['cpu'] / 1e6:5.1f} M events per CPU second ({r['cpu']:.1f} s CPU), "
-              f"{n / r['wall'] / 1e6:5.1f} M events/s wall ({r['wall']:.1f} s), peak RSS {r['peak_mb']:.0f} MB",
-              flush=True)
+        for label, root in roots:
+            r = convert_in_child(path, gps, args.out / f"{tag}-{kind}.h5", codec, root)
+            n = int(r["events"])
+            who = f"[{label}] " if args.baseline else ""
+            print(f"{who}convert events {kind:6s} {tag:>3s} {codec:9s} ({path.stat().st_size / 1e6:6.1f} MB, "
+                  f"{n:,} events): {n / r['cpu'] / 1e6:5.1f} M events per CPU second ({r['cpu']:.1f} s CPU), "
+                  f"{n / r['wall'] / 1e6:5.1f} M events/s wall ({r['wall']:.1f} s), peak RSS {r['peak_mb']:.0f} MB",
+                  flush=True)
     print(f"(this process: peak RSS {peak_rss_mb():.0f} MB)")
     if not args.keep:
         for path in args.out.iterdir():
