@@ -13,13 +13,13 @@ repeated back to back in time until ``--events`` events, written in each format 
      they come, the ES row flip in numpy),
    * an independent decoder where one reads the format (aedat for AEDAT4, expelliarmus for EVT 2.0/3.0),
    with the event counts of all three compared;
-2. ``evprep convert events`` end to end (in a fresh subprocess, the command's two library calls
-   ``open_camera_file`` + ``convert``: detection, GPS, decode, time-order guard, ms index, blosc-lz4 HDF5
-   writes, atomic publish) on the AEDAT4 and EVT3 files and on files 10× longer: M events per CPU second
-   and per wall second, and the subprocess's peak RSS. On a shared machine the CPU rate is the one to
-   compare (the wall rate depends on the other jobs). With ``--baseline ROOT`` (another checkout, e.g. the
-   commit before a change) each conversion runs first with that checkout's evprep on the same files, so the
-   before/after rates come from the same run and machine state.
+2. ``evprep convert events`` end to end (best CPU time of ``--repeat`` runs, each in a fresh subprocess:
+   the command's two library calls ``open_camera_file`` + ``convert``: detection, GPS, decode, time-order
+   guard, ms index, blosc-lz4 HDF5 writes, atomic publish) on the AEDAT4 and EVT3 files and on files 10×
+   longer: M events per CPU second and per wall second, and the subprocess's peak RSS. On a shared machine
+   the CPU rate is the one to compare (the wall rate depends on the other jobs). With ``--baseline ROOT``
+   (another checkout, e.g. the commit before a change) each conversion also runs with that checkout's
+   evprep on the same files, alternating, so the before/after rates come from the same run and machine state.
 """
 
 from __future__ import annotations
@@ -213,8 +213,14 @@ def main() -> None:
     runs.append(("evt3", "10x", long_paths["evt3"], "none"))  # the codec's share of the cost
     roots = [("baseline", args.baseline.resolve()), ("this", ROOT)] if args.baseline else [("this", ROOT)]
     for kind, tag, path, codec in runs:
-        for label, root in roots:
-            r = convert_in_child(path, gps, args.out / f"{tag}-{kind}.h5", codec, root)
+        best: dict[str, dict[str, float]] = {}
+        for _ in range(args.repeat):  # alternating, so that both see the same machine state
+            for label, root in roots:
+                r = convert_in_child(path, gps, args.out / f"{tag}-{kind}.h5", codec, root)
+                if label not in best or r["cpu"] < best[label]["cpu"]:
+                    best[label] = r
+        for label, _root in roots:
+            r = best[label]
             n = int(r["events"])
             who = f"[{label}] " if args.baseline else ""
             print(f"{who}convert events {kind:6s} {tag:>3s} {codec:9s} ({path.stat().st_size / 1e6:6.1f} MB, "
