@@ -8,10 +8,10 @@ from pathlib import Path
 import click
 
 from evprep.cli.common import ErrorReportingGroup, quiet_option
-from evprep.errors import ConfigError, OutputError
+from evprep.errors import ConfigError
 from evvpr import __version__
 from evvpr.cli_baselines import baseline, compare_cmd
-from evvpr.cli_common import advice, config_options, device_option, echo_recalls
+from evvpr.cli_common import config_options, device_option, echo_recalls
 
 
 @click.group(cls=ErrorReportingGroup, context_settings={"help_option_names": ["-h", "--help"]})
@@ -43,19 +43,18 @@ def train(shards: Path, run_dir: Path, config_file: Path | None, overrides: tupl
     changes: dict[str, object] = {}
     if resume:
         for text in overrides:
-            section, key, value = parse_override(text)
+            section, key, value = parse_override(text, origin="--set")
             if (section, key) not in (("train", "epochs"), ("train", "max_steps")):
                 raise ConfigError(f"--resume keeps the run's configuration; only train.epochs and train.max_steps "
                                   f"may be changed, not {section}.{key}")
             changes[key] = value
         config = None
     else:
-        config = load_config(config_file, overrides)
+        config = load_config(config_file, overrides, overrides_origin="--set")
     from evvpr.train import fit
 
-    with advice((OutputError, "; pass --resume to continue it or choose another --out")):
-        result = fit(shards, run_dir, config, resume=resume, resume_changes=changes, changes_origin="--set",
-                     device_name=device, progress=not quiet, log=click.echo)
+    result = fit(shards, run_dir, config, resume=resume, resume_changes=changes, changes_origin="--set",
+                 device_name=device, progress=not quiet, log=click.echo)
     if os.environ.get("RANK", "0") != "0":
         return  # under torchrun, rank 0 reports
     best = f", best val R@5 {result.best_r5:.2f}" if result.best_r5 >= 0 else ""
@@ -81,9 +80,8 @@ def eval_cmd(run: Path, shards: Path, split: str, out_dir: Path | None, phi: flo
 
     if phi is not None and phi <= 0:
         raise ConfigError(f"--phi must be positive, got {phi}")
-    with advice():
-        evaluation = evaluate_run(run, shards, split, out_dir=out_dir, phi_m=phi, no_positive=no_positive,
-                                  batch_size=batch_size, device_name=device, progress=not quiet)
+    evaluation = evaluate_run(run, shards, split, out_dir=out_dir, phi_m=phi, no_positive=no_positive,
+                              batch_size=batch_size, device_name=device, progress=not quiet)
     echo_recalls(evaluation.recalls, f"{evaluation.checkpoint} on {split}", evaluation.out_dir)
 
 
@@ -102,9 +100,8 @@ def embed(run: Path, shards: Path, output: Path, split: str, batch_size: int | N
     """Descriptors of every bin of SHARDS (with ids, positions, roles) for other tools."""
     from evvpr.evaluate import embed_shards
 
-    with advice((OutputError, "; pass --overwrite to replace it")):
-        embedding = embed_shards(run, shards, output, split, batch_size=batch_size, overwrite=overwrite,
-                                 device_name=device, progress=not quiet)
+    embedding = embed_shards(run, shards, output, split, batch_size=batch_size, overwrite=overwrite,
+                             device_name=device, progress=not quiet)
     click.echo(f"{output}: {embedding.count} descriptors of dimension {embedding.dim} "
                f"({split} split{'s' if split == 'all' else ''}) from {embedding.checkpoint}")
 
@@ -122,9 +119,8 @@ def init_cmd(shards: Path, run_dir: Path, config_file: Path | None, overrides: t
     from evvpr.config import load_config
     from evvpr.train import init_run
 
-    config = load_config(config_file, overrides)
-    with advice():
-        result = init_run(shards, run_dir, config, device_name=device, progress=not quiet)
+    config = load_config(config_file, overrides, overrides_origin="--set")
+    result = init_run(shards, run_dir, config, device_name=device, progress=not quiet)
     click.echo(f"{result.checkpoint}: untrained network (NetVLAD by k-means: K = {result.clusters}, "
                f"alpha = {result.alpha:.2f})")
 

@@ -8,7 +8,7 @@ import click
 
 from evprep.cli.common import ErrorReportingGroup, quiet_option
 from evprep.errors import ConfigError
-from evvpr.cli_common import advice, echo_recalls
+from evvpr.cli_common import echo_recalls
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -51,7 +51,6 @@ def seqslam_cmd(shards: Path, out_dir: Path | None, split: str, source: str, siz
     """SeqSLAM on a split of SHARDS: Recall@1/5/10/20 with the same φ and queries as `evvpr eval`."""
     from evvpr.baselines.seqslam import SeqSLAMConfig
     from evvpr.baselines.seqslam_eval import run_seqslam
-    from evvpr.errors import MissingFramesError
 
     if not 0 < v_min <= v_max:
         raise ConfigError(f"the velocity range needs 0 < --v-min <= --v-max, got {v_min:g} and {v_max:g}")
@@ -60,9 +59,8 @@ def seqslam_cmd(shards: Path, out_dir: Path | None, split: str, source: str, siz
     config = SeqSLAMConfig(size=_size(size), patch=patch, metric=metric, contrast_window=contrast_window,
                            sequence_length=sequence_length, v_min=v_min, v_max=v_max, v_steps=v_steps)
     out_dir = out_dir or Path("runs") / f"seqslam-{source}-{split}"
-    with advice((MissingFramesError, " (split with --frames); use --input events")):
-        result = run_seqslam(shards, out_dir, split, config, source=source, phi_m=phi, no_positive=no_positive,
-                             progress=not quiet)
+    result = run_seqslam(shards, out_dir, split, config, source=source, phi_m=phi, no_positive=no_positive,
+                         progress=not quiet)
     echo_recalls(result, f"SeqSLAM ({source}, L = {sequence_length}) on {split}", out_dir)
 
 
@@ -84,7 +82,6 @@ def compare_cmd(runs: tuple[str, ...], seqslam_dirs: tuple[str, ...], prefix: Pa
                 groups: tuple[str, ...], chart: Path | None, title: str, allow_mismatch: bool) -> None:
     """Per-recording Recall@N of several runs (RUN or LABEL=RUN) in the paper's Table 3 layout."""
     from evvpr.compare import compare_inputs, markdown, wide
-    from evvpr.errors import MismatchError
 
     if not runs and not seqslam_dirs:
         raise ConfigError("nothing to compare: give at least one run or --seqslam folder")
@@ -94,8 +91,7 @@ def compare_cmd(runs: tuple[str, ...], seqslam_dirs: tuple[str, ...], prefix: Pa
         if not sep or not label or not pattern:
             raise ConfigError(f"expected LABEL=GLOB, got {g!r}", where="--group")
         parsed.append((label, pattern))
-    with advice((MismatchError, "; pass --allow-mismatch to compare anyway")):
-        long, written = compare_inputs(runs, seqslam_dirs, prefix, split=split, groups=parsed,
-                                       allow_mismatch=allow_mismatch, chart=chart, title=title)
+    long, written = compare_inputs(runs, seqslam_dirs, prefix, split=split, groups=parsed,
+                                   allow_mismatch=allow_mismatch, chart=chart, title=title)
     click.echo(markdown(wide(long, "R@1"), "Recall@1 (%)"))
     click.echo("wrote " + ", ".join(str(p) for p in written))

@@ -1,17 +1,13 @@
-"""Pieces shared by evvpr's commands (cli.py, cli_baselines.py): repeated options, the advice a command adds
-to a library error, and the summary of a recall table."""
+"""Pieces shared by evvpr's commands (cli.py, cli_baselines.py): repeated options and the summary of a recall
+table. Library errors get their advice from evprep/cli/common.py's ErrorReportingGroup (``fix`` keys)."""
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import click
-
-from evprep.errors import EvprepError
-from evvpr.errors import DeviceError
 
 if TYPE_CHECKING:
     from evvpr.evaluate import RecallTable
@@ -27,22 +23,6 @@ def config_options(f: Callable[..., Any]) -> Callable[..., Any]:
 
 device_option = click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True,
                              help="Where the network runs (under torchrun: one process per GPU).")
-
-
-@contextmanager
-def advice(*hints: tuple[type[EvprepError], str]) -> Iterator[None]:
-    """Library errors with the command line's advice: the library names no flags, the command knows them.
-
-    The first hint whose error type matches appends its text to the message; a DeviceError names --device."""
-    try:
-        yield
-    except DeviceError as err:
-        raise click.ClickException(f"--device {err.device}, but {err.reason}") from None
-    except EvprepError as err:
-        for kind, text in hints:
-            if isinstance(err, kind):
-                raise click.ClickException(f"{err}{text}") from None
-        raise
 
 
 def echo_recalls(table: RecallTable, what: str, out_dir: Path) -> None:

@@ -104,13 +104,13 @@ def compare(results: Sequence[MethodResult], groups: Sequence[tuple[str, str]] =
         phis = {r.phi_m for r in results}
         if len(phis) > 1:
             raise MismatchError("the inputs were evaluated with different φ ("
-                                + ", ".join(f"{r.label} {r.phi_m:g} m" for r in results) + ")")
+                                + ", ".join(f"{r.label} {r.phi_m:g} m" for r in results) + ")", fix="allow_mismatch")
         counts = {r.label: dict(zip(r.table["recording"], r.table["queries"], strict=True)) for r in results}
         first = results[0].label
         for label, c in counts.items():
             if c != counts[first]:
                 raise MismatchError(f"{label} and {first} were evaluated on different queries (per-recording "
-                                    "counts differ)")
+                                    "counts differ)", fix="allow_mismatch")
     parts = []
     for r in results:
         table = group_recordings(r, groups) if groups else r.table

@@ -1,4 +1,4 @@
-"""Run configuration: frozen dataclasses per section, loaded from TOML with ``--set section.key=value`` overrides.
+"""Run configuration: frozen dataclasses per section, loaded from TOML with ``section.key=value`` overrides.
 
 Each section checks itself when it is built (evprep.config_tools): a wrong type, a choice outside its
 ``Literal``, a non-finite or out-of-range number is a ConfigError naming ``section.key``; an unknown key
@@ -181,10 +181,12 @@ def apply_values(config: Config, values: dict[str, Any], origin: str = "config")
     return Config(**sections)
 
 
-def parse_override(text: str) -> tuple[str, str, Any]:
-    """``section.key=value``; the value is read as a TOML value, or as a plain string when it is not one."""
+def parse_override(text: str, origin: str = "overrides") -> tuple[str, str, Any]:
+    """``section.key=value``; the value is read as a TOML value, or as a plain string when it is not one.
+
+    ``origin`` names where the text came from in messages (the command line passes its flag, ``--set``)."""
     if "=" not in text or "." not in text.split("=", 1)[0]:
-        raise ConfigError(f"expected section.key=value, got {text!r}", where="--set")
+        raise ConfigError(f"expected section.key=value, got {text!r}", where=origin)
     name, raw = text.split("=", 1)
     section, key = name.strip().split(".", 1)
     try:
@@ -194,8 +196,10 @@ def parse_override(text: str) -> tuple[str, str, Any]:
     return section, key, value
 
 
-def load_config(path: Path | None = None, overrides: tuple[str, ...] | list[str] = ()) -> Config:
-    """Defaults ← TOML file ← ``--set`` overrides (later wins)."""
+def load_config(path: Path | None = None, overrides: tuple[str, ...] | list[str] = (),
+                overrides_origin: str = "overrides") -> Config:
+    """Defaults ← TOML file ← ``section.key=value`` overrides (later wins); ``overrides_origin`` names them in
+    messages (the command line passes its flag, ``--set``)."""
     config = Config()
     if path is not None:
         data = load_toml(path)
@@ -203,9 +207,9 @@ def load_config(path: Path | None = None, overrides: tuple[str, ...] | list[str]
         config = apply_values(config, data, origin=str(path))
     nested: dict[str, dict[str, Any]] = {}
     for text in overrides:
-        section, key, value = parse_override(text)
+        section, key, value = parse_override(text, overrides_origin)
         nested.setdefault(section, {})[key] = value
-    return apply_values(config, nested, origin="--set") if nested else config
+    return apply_values(config, nested, origin=overrides_origin) if nested else config
 
 
 def config_from_dict(data: dict[str, Any]) -> Config:

@@ -1,5 +1,6 @@
 """evvpr's own exceptions: precise subclasses of evprep's hierarchy (evprep/errors.py), so that one handler
-reports every library error, and a command can add the advice that only it knows (which flag to pass)."""
+reports every library error; their ``fix`` keys name the remedy and the command line words it
+(evprep/cli/common.py's ADVICE)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ class DeviceError(ConfigError):
     """The device asked for is not available to torch."""
 
     def __init__(self, device: str, message: str):
-        super().__init__(message, where=f"device {device}")
+        super().__init__(message, where=f"device {device}", fix="device")
         self.device = device
 
 

@@ -266,7 +266,7 @@ def embed_shards(run_or_ckpt: Path, shard_dir: Path, output: Path, split: str = 
     """The descriptors of every bin of a split (``all``, ``train``, ``test``) of the shards, written to
     ``output`` by :func:`write_embeddings`; an existing output is an OutputError unless ``overwrite``."""
     if output.exists() and not overwrite:
-        raise OutputError("output exists", path=output)
+        raise OutputError("output exists", path=output, fix="overwrite_descriptors")
     device = torch_device(device_name)
     shards = open_shards(shard_dir)
     model, config, checkpoint = load_model(run_or_ckpt, shards.sensor_size, device)

@@ -366,7 +366,7 @@ def run_config(run_dir: Path, config: Config | None, resume: bool, resume_change
     if config is None:
         raise ValueError("a new run needs a configuration")
     if last_path.exists():
-        raise OutputError("the run directory already has a checkpoint", path=run_dir)
+        raise OutputError("the run directory already has a checkpoint", path=run_dir, fix="resume_or_out")
     return config, None
 
 

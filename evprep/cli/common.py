@@ -33,11 +33,19 @@ ADVICE = {
     "frame_times_or_rate": " (--timestamps or --frame-rate)",
     "video_frame_rate": "; for a video give --frame-rate F",
     "set": "; set it with --set",
+    "resume_or_out": "; pass --resume to continue it or choose another --out",
+    "overwrite_descriptors": "; pass --overwrite to replace it",
+    "allow_mismatch": "; pass --allow-mismatch to compare anyway",
 }
 
 
 def error_line(err: EvprepError) -> str:
-    """The library's message with the command line's advice for it."""
+    """The library's message with the command line's advice for it.
+
+    evvpr's DeviceError (``fix="device"``) is the one error that the flag words itself:
+    ``--device cuda, but torch sees no CUDA device``."""
+    if err.fix == "device":
+        return f"--device {getattr(err, 'device', '')}, but {err.reason}"
     return str(err) + ADVICE.get(err.fix or "", "")
 
 

@@ -69,7 +69,7 @@ def evaluate_seqslam(shards: ShardSet, split: str, config: SeqSLAMConfig, *, sou
     if source not in ("frames", "events"):
         raise ConfigError(f"unknown input {source!r}; choose frames or events")
     if source == "frames" and not shards.has_frames:
-        raise MissingFramesError("the shards have no intensity frames", path=shards.directory)
+        raise MissingFramesError("the shards have no intensity frames", path=shards.directory, fix="seqslam_frames")
     db_rows, q_rows = database_and_queries(shards, split)
     bins = shards.bins
     db_images = bin_images(shards, db_rows, source, progress, "database")

@@ -51,7 +51,8 @@ def main() -> None:
 
 def run(args: argparse.Namespace, shard_dir: Path) -> None:
     shards = ShardSet(shard_dir)
-    config = resolve_from_manifest(load_config(args.config, args.overrides), shards.thresholds)
+    config = load_config(args.config, args.overrides, overrides_origin="--set")
+    config = resolve_from_manifest(config, shards.thresholds)
     data = prepare_data(shards, config)
     t = config.train
     rng = np.random.default_rng(0)

@@ -45,7 +45,7 @@ def test_int_accepted_for_float_and_string_without_quotes():
 ])
 def test_bad_values_are_config_errors(override, message):
     with pytest.raises(ConfigError) as err:
-        load_config(None, [override])
+        load_config(None, [override], overrides_origin="--set")
     assert str(err.value).startswith(message)
 
 
