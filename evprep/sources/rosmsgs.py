@@ -43,32 +43,29 @@ POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 IMAGE = "sensor_msgs/msg/Image"
 
 
-@lru_cache(maxsize=1)
-def typestore() -> Any:
-    """The ROS1 Noetic typestore (its Header has ``seq``) plus ``dvs_msgs`` and ``event_camera_msgs/EventPacket``."""
+def _with_event_types(store_name: str) -> Any:
+    """rosbags' typestore ``store_name`` with ``dvs_msgs/Event``, ``dvs_msgs/EventArray`` and EventPacket added."""
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-    store = get_typestore(Stores.ROS1_NOETIC)
+    store = get_typestore(Stores[store_name])
     types = {}
     types.update(get_types_from_msg(EVENT_MSG, "dvs_msgs/msg/Event"))
     types.update(get_types_from_msg(EVENT_ARRAY_MSG, "dvs_msgs/msg/EventArray"))
     types.update(get_types_from_msg(EVENT_PACKET_MSG, EVENT_PACKET))
     store.register(types)
     return store
+
+
+@lru_cache(maxsize=1)
+def typestore() -> Any:
+    """The ROS1 Noetic typestore (its Header has ``seq``) plus ``dvs_msgs`` and ``event_camera_msgs/EventPacket``."""
+    return _with_event_types("ROS1_NOETIC")
 
 
 @lru_cache(maxsize=1)
 def ros2_typestore() -> Any:
     """The ROS2 Humble typestore plus ``dvs_msgs`` (``time`` is ``builtin_interfaces/Time``) and EventPacket."""
-    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-
-    store = get_typestore(Stores.ROS2_HUMBLE)
-    types = {}
-    types.update(get_types_from_msg(EVENT_MSG, "dvs_msgs/msg/Event"))
-    types.update(get_types_from_msg(EVENT_ARRAY_MSG, "dvs_msgs/msg/EventArray"))
-    types.update(get_types_from_msg(EVENT_PACKET_MSG, EVENT_PACKET))
-    store.register(types)
-    return store
+    return _with_event_types("ROS2_HUMBLE")
 
 
 def ros1_name(msgtype: str) -> str:

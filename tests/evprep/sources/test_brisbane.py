@@ -6,12 +6,12 @@ from click.testing import CliRunner
 
 from evprep.cli import main
 from evprep.cli.common import error_line
-from evprep.convert import convert
 from evprep.errors import FormatError, SourceError
 from evprep.events import EventChunk
 from evprep.recording import Recording
 from evprep.sources.brisbane import TRAVERSES, BrisbaneSource, detect_traverse, read_nmea
 from evprep.synth.brisbane_writer import nmea_sentence, write_brisbane_bag, write_brisbane_parquet, write_nmea
+from tests.evprep.sources.helpers import assert_events_equal, convert_to_recording
 
 LAT0, LON0 = -27.4698, 153.0251  # Brisbane, UTM 56J (EPSG:32756)
 SUNSET1_ID, SUNSET1_VB = TRAVERSES["sunset1"]
@@ -32,18 +32,7 @@ def fixes(t_start: int, seconds: float = 8.0) -> tuple[np.ndarray, np.ndarray, n
 
 
 def convert_source(tmp_path: Path, src: BrisbaneSource, **kw: object) -> Recording:
-    try:
-        convert(src, tmp_path / "out.h5", progress=False, overwrite=True,
-                source_files=[src.events_path, src.nmea_path], **kw)
-    finally:
-        src.close()
-    return Recording(tmp_path / "out.h5")
-
-
-def assert_events_equal(a: EventChunk, b: EventChunk) -> None:
-    assert len(a) == len(b) > 0
-    for name in "xytp":
-        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    return convert_to_recording(tmp_path, src, [src.events_path, src.nmea_path], **kw)
 
 
 @pytest.mark.parametrize("p_type", ["uint8", "bool", "int8"])

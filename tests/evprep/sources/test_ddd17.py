@@ -21,6 +21,7 @@ from evprep.synth.ddd17_writer import (
     polarity_packet,
     write_ddd17,
 )
+from tests.evprep.sources.helpers import assert_events_equal
 
 T0 = 1_487_350_455_123_457  # µs, a DDD17-era host time, not on a millisecond boundary
 LAT0, LON0 = 47.377, 8.542  # Zurich, UTM 32T
@@ -50,12 +51,6 @@ def open_converted(tmp_path: Path, path: Path, **kw: object) -> tuple[Recording,
     finally:
         src.close()
     return Recording(tmp_path / "out.h5"), src
-
-
-def assert_events_equal(a: EventChunk, b: EventChunk) -> None:
-    assert len(a) == len(b) > 0
-    for name in "xytp":
-        assert np.array_equal(getattr(a, name), getattr(b, name)), name
 
 
 # -- the writer is faithful to the recorder -------------------------------------------------------------

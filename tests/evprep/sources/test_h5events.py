@@ -7,12 +7,12 @@ from click.testing import CliRunner
 
 from evprep.cli import main
 from evprep.cli.common import error_line
-from evprep.convert import convert
 from evprep.errors import ConfigError, FormatError, SourceError
 from evprep.events import EventChunk
 from evprep.recording import Recording
 from evprep.sources.h5events import H5EventsSource, read_pose_csv
 from evprep.synth.h5_writer import write_dsec_events, write_v2e_h5
+from tests.evprep.sources.helpers import assert_events_equal, convert_to_recording
 
 T0 = 1_620_000_000_123_457  # µs
 LAT0, LON0 = 47.377, 8.542
@@ -42,17 +42,7 @@ def write_local_csv(path: Path, t0: int, seconds: float = 4.0) -> Path:
 
 
 def run(tmp_path: Path, src: H5EventsSource, files: list[Path]) -> Recording:
-    try:
-        convert(src, tmp_path / "out.h5", progress=False, overwrite=True, source_files=files)
-    finally:
-        src.close()
-    return Recording(tmp_path / "out.h5")
-
-
-def assert_events_equal(a: EventChunk, b: EventChunk) -> None:
-    assert len(a) == len(b) > 0
-    for name in "xytp":
-        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    return convert_to_recording(tmp_path, src, files)
 
 
 @pytest.mark.parametrize("compression", ["none", "gzip", "blosc-zstd"])
