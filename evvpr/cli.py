@@ -11,7 +11,11 @@ from evprep.cli.common import ErrorReportingGroup, quiet_option
 from evprep.errors import ConfigError, OutputError
 from evvpr import __version__
 from evvpr.cli_baselines import baseline, compare_cmd
-from evvpr.cli_common import advice, config_options, device_option, echo_recalls
+from evvpr.cli_common import advice, config_options, device_option, echo_recalls, threads_option
+
+# Waiting OpenMP threads sleep instead of spinning on cores that other jobs need (evvpr/threads.py). Set here,
+# before any command imports torch: the OpenMP runtime reads it once, when it loads.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 @click.group(cls=ErrorReportingGroup, context_settings={"help_option_names": ["-h", "--help"]})
@@ -31,9 +35,10 @@ main.add_command(compare_cmd)
 @config_options
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its last.pt.")
 @device_option
+@threads_option
 @quiet_option
 def train(shards: Path, run_dir: Path, config_file: Path | None, overrides: tuple[str, ...], resume: bool,
-          device: str, quiet: bool) -> None:
+          device: str, threads: int | None, quiet: bool) -> None:
     """Train Event-VPR on the train split of SHARDS."""
     from evvpr.config import load_config, parse_override
 
@@ -55,7 +60,7 @@ def train(shards: Path, run_dir: Path, config_file: Path | None, overrides: tupl
 
     with advice((OutputError, "; pass --resume to continue it or choose another --out")):
         result = fit(shards, run_dir, config, resume=resume, resume_changes=changes, changes_origin="--set",
-                     device_name=device, progress=not quiet, log=click.echo)
+                     device_name=device, progress=not quiet, log=click.echo, threads=threads)
     if os.environ.get("RANK", "0") != "0":
         return  # under torchrun, rank 0 reports
     best = f", best val R@5 {result.best_r5:.2f}" if result.best_r5 >= 0 else ""
@@ -73,11 +78,15 @@ def train(shards: Path, run_dir: Path, config_file: Path | None, overrides: tupl
               help="Queries without a database bin within φ: keep as misses or drop (default: the run's).")
 @click.option("--batch-size", type=click.IntRange(min=1), help="Bins per forward pass.")
 @device_option
+@threads_option
 @quiet_option
 def eval_cmd(run: Path, shards: Path, split: str, out_dir: Path | None, phi: float | None, no_positive: str | None,
-             batch_size: int | None, device: str, quiet: bool) -> None:
+             batch_size: int | None, device: str, threads: int | None, quiet: bool) -> None:
     """Recall@N of a trained run (RUN directory or checkpoint file) on a split of SHARDS."""
     from evvpr.evaluate import evaluate_run
+    from evvpr.threads import set_threads
+
+    set_threads(threads or 0)
 
     if phi is not None and phi <= 0:
         raise ConfigError(f"--phi must be positive, got {phi}")
@@ -96,11 +105,15 @@ def eval_cmd(run: Path, shards: Path, split: str, out_dir: Path | None, phi: flo
 @click.option("--batch-size", type=click.IntRange(min=1), help="Bins per forward pass.")
 @click.option("--overwrite", is_flag=True, help="Replace the output if it exists.")
 @device_option
+@threads_option
 @quiet_option
 def embed(run: Path, shards: Path, output: Path, split: str, batch_size: int | None, overwrite: bool, device: str,
-          quiet: bool) -> None:
+          threads: int | None, quiet: bool) -> None:
     """Descriptors of every bin of SHARDS (with ids, positions, roles) for other tools."""
     from evvpr.evaluate import embed_shards
+    from evvpr.threads import set_threads
+
+    set_threads(threads or 0)
 
     with advice((OutputError, "; pass --overwrite to replace it")):
         embedding = embed_shards(run, shards, output, split, batch_size=batch_size, overwrite=overwrite,
@@ -115,16 +128,17 @@ def embed(run: Path, shards: Path, output: Path, split: str, batch_size: int | N
               help="Folder for init.pt (and config.toml).")
 @config_options
 @device_option
+@threads_option
 @quiet_option
 def init_cmd(shards: Path, run_dir: Path, config_file: Path | None, overrides: tuple[str, ...], device: str,
-             quiet: bool) -> None:
+             threads: int | None, quiet: bool) -> None:
     """Write RUN/init.pt: the network as `evvpr train` starts it (the untrained baseline for `evvpr eval`)."""
     from evvpr.config import load_config
     from evvpr.train import init_run
 
     config = load_config(config_file, overrides)
     with advice():
-        result = init_run(shards, run_dir, config, device_name=device, progress=not quiet)
+        result = init_run(shards, run_dir, config, device_name=device, progress=not quiet, threads=threads)
     click.echo(f"{result.checkpoint}: untrained network (NetVLAD by k-means: K = {result.clusters}, "
                f"alpha = {result.alpha:.2f})")
 

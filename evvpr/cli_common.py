@@ -28,6 +28,10 @@ def config_options(f: Callable[..., Any]) -> Callable[..., Any]:
 device_option = click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True,
                              help="Where the network runs (under torchrun: one process per GPU).")
 
+threads_option = click.option("--threads", type=click.IntRange(min=0), metavar="N",
+                              help="CPU threads of torch (0 = automatic: the cores this process may use; "
+                                   "train: default train.threads).")
+
 
 @contextmanager
 def advice(*hints: tuple[type[EvprepError], str]) -> Iterator[None]:

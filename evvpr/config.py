@@ -77,6 +77,7 @@ class TrainConfig:
     kmeans_samples: int = 50_000
     kmeans_per_bin: int = 100
     tensorboard: bool = False
+    threads: int = 0  # CPU threads of torch; 0 = automatic (evvpr/threads.py)
 
 
 @dataclass(frozen=True)
@@ -149,6 +150,23 @@ def _check(config: Config) -> Config:
     for key, value in positive.items():
         if not value > 0:
             raise ConfigError(f"must be positive, got {value}", where=key)
+    for section in (m, mi, t, e):  # NaN passes every comparison below, and infinity most of them
+        for f in fields(section):
+            value = getattr(section, f.name)
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ConfigError(f"must be a finite number, got {value}", where=f"{_name(section)}.{f.name}")
+    at_least_zero = {"train.seed": t.seed, "train.max_steps": t.max_steps,
+                     "train.queries_per_epoch": t.queries_per_epoch, "train.patience": t.patience,
+                     "train.num_workers": t.num_workers, "train.threads": t.threads,
+                     "train.checkpoint_every": t.checkpoint_every, "train.weight_decay": t.weight_decay,
+                     "train.grad_clip": t.grad_clip, "train.momentum": t.momentum, "mining.margin": mi.margin,
+                     "mining.random_negatives": mi.random_negatives, "mining.hard_negatives": mi.hard_negatives}
+    for key, value in at_least_zero.items():
+        if value is not None and value < 0:
+            raise ConfigError(f"must be 0 or more, got {value}", where=key)
+    for key, value in {"train.lr_step_epochs": t.lr_step_epochs, "train.lr_gamma": t.lr_gamma}.items():
+        if not value > 0:
+            raise ConfigError(f"must be positive, got {value}", where=key)
     if t.augment_shift_px < 0:
         raise ConfigError(f"must be 0 or more, got {t.augment_shift_px}", where="train.augment_shift_px")
     if not 0.0 <= t.augment_drop < 1.0:
@@ -161,6 +179,10 @@ def _check(config: Config) -> Config:
         if value is not None and not (math.isfinite(value) and value > 0):
             raise ConfigError(f"must be a positive number of metres, got {value}", where=key)
     return config
+
+
+def _name(section: Any) -> str:
+    return {ModelConfig: "model", MiningConfig: "mining", TrainConfig: "train", EvalConfig: "eval"}[type(section)]
 
 
 def _coerce(section: str, key: str, value: Any, current: Any, annotation: str) -> Any:

@@ -3,7 +3,7 @@ reports every library error, and a command can add the advice that only it knows
 
 from __future__ import annotations
 
-from evprep.errors import ConfigError, ShardError
+from evprep.errors import ConfigError, EvprepError, ShardError
 
 
 class DeviceError(ConfigError):
@@ -20,3 +20,7 @@ class MismatchError(ConfigError):
 
 class MissingFramesError(ShardError):
     """The shards have no intensity frames, and the method asked for needs them."""
+
+
+class DivergedError(EvprepError):
+    """Training produced a NaN or infinite loss, gradient or weight: the run stops without saving it."""

@@ -39,10 +39,13 @@ from evprep.errors import CheckpointError, ConfigError, OutputError, ShardError
 from evprep.shards import ShardSet
 from evvpr.checkpoint import (
     RunState,
+    check_shard_identity,
     checkpoint_config,
     load_checkpoint,
+    non_finite_tensors,
     restore_training,
     save_checkpoint,
+    shard_identity,
     training_payload,
 )
 from evvpr.config import Config, apply_values, resolve_from_manifest, to_toml
@@ -58,10 +61,12 @@ from evvpr.data import (
     open_shards,
 )
 from evvpr.distributed import World, barrier, close_world, gather_objects, init_world, sync_buffers, torch_device
+from evvpr.errors import DivergedError
 from evvpr.evaluate import compute_descriptors, recall_table
 from evvpr.losses import batch_loss
 from evvpr.mining import Miner, neighbours_within, plan_chunks
 from evvpr.models import EventVPRNet
+from evvpr.threads import set_threads
 
 METRIC_FIELDS = ["kind", "step", "epoch", "loss", "lr", "R@1", "R@5", "R@10", "R@20", "tuples", "skipped_queries",
                  "elapsed_s", "samples_per_s", "data_wait_s"]
@@ -190,11 +195,12 @@ class InitResult:
 
 
 def init_run(shard_dir: Path, run_dir: Path, config: Config, *, device_name: str = "cpu",
-             progress: bool = False) -> InitResult:
+             progress: bool = False, threads: int | None = None) -> InitResult:
     """``run_dir/init.pt`` (and the resolved ``config.toml``): the network as :func:`fit` starts it — the same
     seeding and order, so its weights equal a run's step-0 weights: random backbone (or model.weights), NetVLAD
     initialised by k-means on training database bins. The untrained baseline for evaluation."""
     device = torch_device(device_name)
+    set_threads(config.train.threads if threads is None else threads)
     shards = open_shards(shard_dir)
     config = resolve_from_manifest(config, shards.thresholds)
     data = prepare_data(shards, config)
@@ -292,6 +298,8 @@ class TrainingRun:
     metrics: MetricsLog | None  # rank 0 only
     progress: bool
     log: Callable[[str], None]
+    data_identity: dict[str, Any] = field(default_factory=dict)  # the shards, stored in every checkpoint
+    saved_step: int | None = None  # step of the last.pt on disk, when this process wrote or read it
     started: float = field(default_factory=time.perf_counter)
     throughput: Throughput = field(default_factory=Throughput)
     db_index: dict[int, int] = field(init=False)  # shard row → training database position
@@ -302,19 +310,36 @@ class TrainingRun:
         self.query_index = {int(r): i for i, r in enumerate(self.data.query_rows)}
 
     def save(self, name: str) -> None:
-        """``run_dir/name`` from rank 0 (every rank holds the same weights and, after the gathers, state)."""
+        """``run_dir/name`` from rank 0 (every rank holds the same weights and, after the gathers, state). Weights
+        holding a NaN or infinity are never saved: every rank checks (the same weights), and all stop."""
+        poisoned = non_finite_tensors(self.model.state_dict())
+        if poisoned:
+            self.diverged(f"the weights hold NaN or infinite values ({', '.join(poisoned[:3])})", self.state.step)
         if self.world.main:
             save_checkpoint(self.run_dir / name, training_payload(
                 self.model, self.optimiser, self.scheduler, self.state, self.config, self.data.shards.sensor_size,
-                self.world.size))
+                self.world.size, self.data_identity))
+        if name == "last.pt":
+            self.saved_step = self.state.step
+
+    def diverged(self, what: str, step: int) -> None:
+        """Stop the run: ``what`` went non-finite at optimiser step ``step`` (counted from 1); nothing more is
+        saved."""
+        last = self.run_dir / "last.pt"
+        good = (f"last good checkpoint: {last} (step {self.saved_step})" if self.saved_step is not None
+                else "no checkpoint was written")
+        raise DivergedError(f"{what}; training stopped without saving, {good}", path=self.run_dir,
+                            where=f"step {step} (epoch {self.state.epoch + 1})")
 
 
 def fit(shard_dir: Path, run_dir: Path, config: Config | None, *, resume: bool = False,
         resume_changes: dict[str, Any] | None = None, changes_origin: str = "resume changes",
-        device_name: str = "cpu", progress: bool = True, log: Callable[[str], None] = lambda line: None) -> FitResult:
+        device_name: str = "cpu", progress: bool = True, log: Callable[[str], None] = lambda line: None,
+        threads: int | None = None) -> FitResult:
     """Train a new run in ``run_dir`` with ``config``, or resume it (``resume=True``: the run's own
     configuration, with ``resume_changes`` — only ``epochs`` and ``max_steps`` — applied to its train section;
-    ``changes_origin`` names where they came from in error messages)."""
+    ``changes_origin`` names where they came from in error messages). ``threads``: CPU threads (None = the
+    configuration's train.threads, 0 = automatic, see evvpr/threads.py)."""
     torch_device(device_name)  # refuse a missing GPU before joining a process group
     world = init_world(device_name)
     if not world.main:
@@ -322,7 +347,7 @@ def fit(shard_dir: Path, run_dir: Path, config: Config | None, *, resume: bool =
     try:
         run = start_or_resume(shard_dir, Path(run_dir), config, resume=resume, resume_changes=resume_changes,
                               changes_origin=changes_origin, device_name=device_name, progress=progress, log=log,
-                              world=world)
+                              world=world, threads=threads)
         if run.state.finished:
             log(f"run already finished ({run.state.stop_reason}); nothing to do")
             return FitResult(run.run_dir, run.state.step, run.state.epoch, run.state.best_r5, run.state.stop_reason)
@@ -372,15 +397,18 @@ def run_config(run_dir: Path, config: Config | None, resume: bool, resume_change
 
 def start_or_resume(shard_dir: Path, run_dir: Path, config: Config | None, *, resume: bool,
                     resume_changes: dict[str, Any] | None, changes_origin: str, device_name: str, progress: bool,
-                    log: Callable[[str], None], world: World) -> TrainingRun:
+                    log: Callable[[str], None], world: World, threads: int | None = None) -> TrainingRun:
     """Everything a run needs, restored from its last.pt, or new: the resolved config.toml written, the network
     seeded (random backbone or model.weights) and NetVLAD initialised by k-means."""
     device = torch_device(device_name, world.local_rank)
     if device.type == "cuda":
         torch.cuda.set_device(device)
     config, checkpoint = run_config(run_dir, config, resume, resume_changes, changes_origin)
+    set_threads(config.train.threads if threads is None else threads)
     shards = open_shards(shard_dir, verify=world.main)
     barrier(world)
+    if checkpoint is not None:
+        check_shard_identity(checkpoint, shards, run_dir / "last.pt")
     config = resolve_from_manifest(config, shards.thresholds)
     data = prepare_data(shards, config)
     if world.main:
@@ -389,6 +417,7 @@ def start_or_resume(shard_dir: Path, run_dir: Path, config: Config | None, *, re
     optimiser, scheduler = build_optimiser(model, config)
     if checkpoint is not None:
         state = restore_training(checkpoint, model, optimiser, scheduler, world.size)
+        reopen_if_extended(state, config)
         log(f"resumed {run_dir} at step {state.step} ({state.epoch} epochs done)")
     else:
         state = RunState()
@@ -402,7 +431,17 @@ def start_or_resume(shard_dir: Path, run_dir: Path, config: Config | None, *, re
     metrics = MetricsLog(run_dir / "metrics.csv", state.step if checkpoint is not None else None,
                          config.train.tensorboard) if world.main else None
     return TrainingRun(run_dir, config, data, world, device, model, train_model, optimiser, scheduler, state,
-                       metrics, progress, log)
+                       metrics, progress, log, shard_identity(shards),
+                       saved_step=state.step if checkpoint is not None else None)
+
+
+def reopen_if_extended(state: RunState, config: Config) -> None:
+    """A run finished by its epoch count continues when resumed with more epochs (``--set train.epochs=N``);
+    one stopped early (patience) stays stopped."""
+    t = config.train
+    early_stopped = t.patience > 0 and state.bad_epochs >= t.patience
+    if state.finished and state.epoch < t.epochs and not early_stopped:
+        state.finished, state.stop_reason = False, ""
 
 
 # -- an epoch -------------------------------------------------------------------------------------
@@ -492,10 +531,20 @@ def train_step(run: TrainingRun, tuple_batch: TupleBatch) -> float:
     loss = batch_loss(descriptors.float(), tuple_batch.negatives, mining.margin, mining.distance)
     run.optimiser.zero_grad(set_to_none=True)
     loss.backward()
+    # checked after backward: under DDP the gradients are all-reduced, so every rank sees a NaN and stops
+    grads = [p.grad for p in run.model.parameters() if p.grad is not None]
     if t.grad_clip > 0:
-        torch.nn.utils.clip_grad_norm_(run.model.parameters(), t.grad_clip)
+        grad_norm = torch.nn.utils.clip_grad_norm_(run.model.parameters(), t.grad_clip)
+    else:
+        grad_norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads])) \
+            if grads else torch.zeros(())
+    value = float(loss.detach())
+    if not math.isfinite(value):
+        run.diverged(f"the loss is {value}", run.state.step + 1)
+    if not bool(torch.isfinite(grad_norm)):
+        run.diverged(f"the gradient norm is {float(grad_norm)}", run.state.step + 1)
     run.optimiser.step()
-    return float(loss.detach())
+    return value
 
 
 def end_of_epoch(run: TrainingRun, losses: list[float]) -> None:
