@@ -117,13 +117,14 @@ class TrainConfig:
     kmeans_samples: int = 50_000
     kmeans_per_bin: int = 100
     tensorboard: bool = False
+    threads: int = 0  # CPU threads of torch; 0 = automatic (evvpr/threads.py)
 
     def __post_init__(self) -> None:
         check_fields(self, self.SECTION)
         positive(self, ("epochs", "batch_size", "lr", "cache_batch_size", "log_every", "kmeans_per_bin",
                         "kmeans_samples", "lr_step_epochs"), self.SECTION)
         at_least(self, 0, ("augment_shift_px", "momentum", "weight_decay", "lr_gamma", "queries_per_epoch",
-                           "max_steps", "patience", "grad_clip", "seed", "num_workers", "checkpoint_every"),
+                           "max_steps", "patience", "grad_clip", "seed", "num_workers", "checkpoint_every", "threads"),
                  self.SECTION)
         for key in ("augment_drop", "val_fraction"):
             value = getattr(self, key)

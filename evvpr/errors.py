@@ -4,7 +4,7 @@ reports every library error; their ``fix`` keys name the remedy and the command 
 
 from __future__ import annotations
 
-from evprep.errors import ConfigError, ShardError
+from evprep.errors import ConfigError, EvprepError, ShardError
 
 
 class DeviceError(ConfigError):
@@ -21,3 +21,7 @@ class MismatchError(ConfigError):
 
 class MissingFramesError(ShardError):
     """The shards have no intensity frames, and the method asked for needs them."""
+
+
+class DivergedError(EvprepError):
+    """Training produced a NaN or infinite loss, gradient or weight: the run stops without saving it."""
