@@ -272,7 +272,10 @@ def existing_file(path: Path, what: str = "file") -> Path:
 TIME_UNITS_US = {"s": 1_000_000, "ms": 1_000, "us": 1, "µs": 1}
 
 
-class TimeOffset(click.ParamType):
+MAX_TIME_OFFSET_US = 2**62
+
+
+class TimeOffset(_OneLineParam):
     """``[+-]NUMBER[s|ms|us]`` → µs (an int). ``bare_unit`` is the unit of a number without one.
 
     Both ``convert events`` and ``convert h5`` take this syntax, so ``--time-offset 2.5s`` means the same
@@ -299,6 +302,8 @@ class TimeOffset(click.ParamType):
             self.fail(f"{value!r} is not a time offset; expected a number with a unit, e.g. 2.5s, 40ms or "
                       "1700000000000000us", param, ctx)
         us = int((amount * TIME_UNITS_US[unit or self.bare_unit]).to_integral_value(ROUND_HALF_EVEN))
+        if abs(us) > MAX_TIME_OFFSET_US:  # int64 µs with room for the event times themselves (±146,000 years)
+            self.fail(f"{value!r} is out of range (at most ±{MAX_TIME_OFFSET_US} µs)", param, ctx)
         return TimeOffsetValue(us, bare=unit is None)
 
 

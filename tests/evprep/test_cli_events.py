@@ -205,8 +205,10 @@ def test_time_offset_takes_a_unit_in_both_commands(in_tmp):
         spans[offset] = open_recording(in_tmp / "out.h5").time_range()
     assert set(spans.values()) == {(2_500_000, 4_499_000)}
     code, out = run("convert", "events", events, "--gps", gps, "--time-offset", "2.5h", "-o", "x.h5")
-    assert code == 2 and ("Invalid value for '--time-offset': '2.5h' is not a time offset; expected a number with "
+    assert code == 1 and ("Error: --time-offset: '2.5h' is not a time offset; expected a number with "
                           "a unit, e.g. 2.5s, 40ms or 1700000000000000us") in out
+    code, out = run("convert", "h5", events, "--time-offset", "1e300s", "-o", "x.h5")
+    assert code == 1 and "Error: --time-offset: '1e300s' is out of range (at most ±4611686018427387904 µs)" in out
 
 
 def test_convert_h5_time_offset_with_a_unit_and_the_old_bare_microseconds(in_tmp):
