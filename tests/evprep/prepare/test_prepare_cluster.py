@@ -136,7 +136,8 @@ def test_interrupted_run_resumes_to_the_same_result(sample: Sample, reference, t
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 130, stderr
-    assert "Interrupted; partial output was removed." in stderr
+    # The ledger is published after every recording, so the interrupt names the last complete output (or none).
+    assert "Interrupted; partial output was removed." in stderr or "was complete; it is kept." in stderr, stderr
     done = json.loads((out / "prepare.json").read_text())["recordings"]
     assert 1 <= len(done) < len(COPIES["robotcar"])
     assert not (out / "shards" / "manifest.json").exists()
