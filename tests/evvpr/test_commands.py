@@ -87,7 +87,8 @@ def test_eval_reads_the_checkpoint_of_init(tiny_shards: Path, init_dir: Path, tm
     evaluation = evaluate_run(init_dir / "init.pt", tiny_shards, out_dir=tmp_path / "ev", phi_m=30.0)
     assert evaluation.checkpoint == init_dir / "init.pt" and evaluation.out_dir == tmp_path / "ev"
     assert evaluation.recalls.phi_m == 30.0 and int(evaluation.recalls.overall["queries"]) == 46
-    assert {p.name for p in (tmp_path / "ev").iterdir()} == {"recalls.csv", "recalls.json", "recall_at_n.png", "pr_curve.png"}
+    written = {p.name for p in (tmp_path / "ev").iterdir()}
+    assert written == {"recalls.csv", "recalls.json", "recall_at_n.png", "pr_curve.png"}
     r = run(["eval", init_dir / "init.pt", tiny_shards, "-q"])  # the default folder: beside the checkpoint
     assert r.exit_code == 0, r.output
     assert r.output.splitlines()[-1].startswith(f"{init_dir / 'init.pt'} on test: 46 queries, ")
