@@ -122,8 +122,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         check_fields(self, self.SECTION)
         positive(self, ("epochs", "batch_size", "lr", "cache_batch_size", "log_every", "kmeans_per_bin",
-                        "kmeans_samples", "lr_step_epochs"), self.SECTION)
-        at_least(self, 0, ("augment_shift_px", "momentum", "weight_decay", "lr_gamma", "queries_per_epoch",
+                        "kmeans_samples", "lr_step_epochs", "lr_gamma"), self.SECTION)
+        at_least(self, 0, ("augment_shift_px", "momentum", "weight_decay", "queries_per_epoch",
                            "max_steps", "patience", "grad_clip", "seed", "num_workers", "checkpoint_every", "threads"),
                  self.SECTION)
         for key in ("augment_drop", "val_fraction"):

@@ -186,14 +186,14 @@ def test_weights_gone_infinite_are_never_saved(tiny_shards, tmp_path, monkeypatc
     ("train.max_steps=-5", "train.max_steps: must be 0 or more, got -5"),
     ("train.queries_per_epoch=-1", "train.queries_per_epoch: must be 0 or more, got -1"),
     ("train.threads=-2", "train.threads: must be 0 or more, got -2"),
-    ("mining.hard_negatives=-1", "mining.hard_negatives: must be 0 or more, got -1"),
+    ("mining.hard_negatives=-1", "mining.hard_negatives: must be positive, got -1"),
     ("train.lr_gamma=0", "train.lr_gamma: must be positive, got 0.0"),
     ("train.grad_clip=1e999", "train.grad_clip: must be a finite number, got inf"),
 ])
 def test_bad_config_values_are_refused_when_built(setting, message, tmp_path):
     r = run(["train", str(tmp_path / "shards"), "--out", str(tmp_path / "run"), "--set", setting, "-q"])
     assert r.exit_code == 1
-    assert r.output == f"Error: {message}\n"
+    assert r.output == f"Error: --set: {message}\n"
     assert not (tmp_path / "run").exists()
 
 
