@@ -17,7 +17,7 @@ from evprep.atomic import check_interrupted, os_error_message, refuse_output_ove
 from evprep.codecs import DEFAULT_CODEC
 from evprep.errors import EvprepError, FormatError, SourceError
 from evprep.events import MAX_SPAN_US, EventChunk, MonotonicGuard, TimeOutlierFilter
-from evprep.geo import path_length
+from evprep.geo import PoseTrack, path_length
 from evprep.recording import RecordingWriter
 from evprep.sources.base import Source
 from evprep.summary import written_lines
@@ -82,17 +82,8 @@ def convert(
     refuse_output_over_input(output, list(source_files or []))
     # Poses first: they are small, and a source without usable positions should fail before the
     # expensive event pass.
-    with _reading(source, "poses", source_files):
-        track = source.poses()
-    if len(track) < 2:
-        raise SourceError("fewer than two valid position fixes; nothing to align the events with",
-                          path=source_files[0] if source_files else None)
+    track = _read_poses(source, source_files)
     where = source_files[0] if source_files else None
-    hint = getattr(source, "time_range_hint", None)
-    if hint is not None and (span_hint := hint()) is not None:
-        # Refuse before the expensive pass when the source's index already shows the fixes miss the events
-        # (with a margin, since index times are record times rather than event stamps).
-        _check_overlap(track.t, span_hint, where, margin_us=HINT_MARGIN_US, advice=_overlap_advice(source))
     guard = MonotonicGuard()
     outliers = TimeOutlierFilter()
     with RecordingWriter(
@@ -111,25 +102,7 @@ def convert(
         if span is None:
             raise SourceError("the recording has no events", path=source_files[0] if source_files else None)
         _check_overlap(track.t, span, where, advice=_overlap_advice(source))
-        n_frames = 0
-        if frames:
-            fbar = tqdm(desc=f"frames {output.name}", unit="frame", disable=not progress, leave=False)
-            batch_t: list[int] = []
-            batch_img: list[np.ndarray] = []
-            for frame in _guarded(source.frames(), source, "frames", source_files):
-                check_interrupted()
-                batch_t.append(frame.t)
-                batch_img.append(frame.image)
-                if len(batch_t) == FRAME_BATCH:
-                    writer.add_frames(np.array(batch_t), np.stack(batch_img))
-                    n_frames += len(batch_t)
-                    fbar.update(len(batch_t))
-                    batch_t, batch_img = [], []
-            if batch_t:
-                writer.add_frames(np.array(batch_t), np.stack(batch_img))
-                n_frames += len(batch_t)
-                fbar.update(len(batch_t))
-            fbar.close()
+        n_frames = _write_frames(writer, source, source_files, output.name, progress) if frames else 0
         writer.set_poses(track)
         with _reading(source, "events", source_files):
             counts = dict(source.counts())
@@ -148,6 +121,48 @@ def convert(
         counts=counts, seconds=time.perf_counter() - started, event_span=span,
         pose_span=(int(track.t[0]), int(track.t[-1])), report_overlap=report_overlap,
     )
+
+
+def _read_poses(source: Source, source_files: list[Path] | None) -> PoseTrack:
+    """The source's positions, refused when fewer than two, or when the source's index already shows that
+    they miss the events (with a margin, since index times are record times rather than event stamps)."""
+    where = source_files[0] if source_files else None
+    with _reading(source, "poses", source_files):
+        track = source.poses()
+    if len(track) < 2:
+        raise SourceError("fewer than two valid position fixes; nothing to align the events with", path=where)
+    hint = getattr(source, "time_range_hint", None)
+    if hint is not None and (span_hint := hint()) is not None:
+        _check_overlap(track.t, span_hint, where, margin_us=HINT_MARGIN_US, advice=_overlap_advice(source))
+    return track
+
+
+def _write_frames(writer: RecordingWriter, source: Source, source_files: list[Path] | None, name: str,
+                  progress: bool) -> int:
+    """Copy the source's frames into ``writer`` in batches of FRAME_BATCH; returns how many."""
+    n_frames = 0
+    fbar = tqdm(desc=f"frames {name}", unit="frame", disable=not progress, leave=False)
+    batch_t: list[int] = []
+    batch_img: list[np.ndarray] = []
+
+    def flush() -> None:
+        nonlocal n_frames
+        writer.add_frames(np.array(batch_t), np.stack(batch_img))
+        n_frames += len(batch_t)
+        fbar.update(len(batch_t))
+        batch_t.clear()
+        batch_img.clear()
+
+    for frame in _guarded(source.frames(), source, "frames", source_files):
+        check_interrupted()
+        batch_t.append(frame.t)
+        batch_img.append(frame.image)
+        if len(batch_t) == FRAME_BATCH:
+            flush()
+    if batch_t:
+        flush()
+    fbar.close()
+    return n_frames
 
 
 #: Where each part of a source is read from, by the attribute names the sources use for their files.

@@ -210,22 +210,6 @@ def resolve_phi(explicit: float | None, configured: float | None, thresholds: Ma
     return float(phi_m)
 
 
-def evaluate_shards(model: torch.nn.Module, shards: ShardSet, split: str, *, phi_m: float, ns: Sequence[int],
-                    no_positive: str, batch_size: int, device: torch.device, frames: bool = False,
-                    num_workers: int = 0, progress: bool = False) -> RecallTable:
-    """Recall@N of the split's queries against the split's database."""
-    db_rows, q_rows = database_and_queries(shards, split)
-    dataset = ShardDataset(shards, frames=frames)
-    db = compute_descriptors(model, dataset, db_rows, batch_size=batch_size, device=device, progress=progress,
-                             desc="database", num_workers=num_workers)
-    queries = compute_descriptors(model, dataset, q_rows, batch_size=batch_size, device=device, progress=progress,
-                                  desc="queries", num_workers=num_workers)
-    bins = shards.bins
-    xy = bins[["easting", "northing"]].to_numpy(dtype=np.float64)
-    return recall_table(queries, db, xy[q_rows], xy[db_rows], bins["recording"].to_numpy()[q_rows], phi_m, ns,
-                        no_positive)
-
-
 @dataclass(frozen=True)
 class RunEvaluation:
     recalls: RecallTable  # the first protocol's table (with AUC-PR and Recall@P100)
