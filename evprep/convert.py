@@ -101,7 +101,7 @@ def convert(
         span = writer.time_range
         if span is None:
             raise SourceError("the recording has no events", path=source_files[0] if source_files else None)
-        _check_overlap(track.t, span, where, advice=_overlap_advice(source))
+        _check_overlap(track.t, span, where, source)
         n_frames = _write_frames(writer, source, source_files, output.name, progress) if frames else 0
         writer.set_poses(track)
         with _reading(source, "events", source_files):
@@ -133,7 +133,7 @@ def _read_poses(source: Source, source_files: list[Path] | None) -> PoseTrack:
         raise SourceError("fewer than two valid position fixes; nothing to align the events with", path=where)
     hint = getattr(source, "time_range_hint", None)
     if hint is not None and (span_hint := hint()) is not None:
-        _check_overlap(track.t, span_hint, where, margin_us=HINT_MARGIN_US, advice=_overlap_advice(source))
+        _check_overlap(track.t, span_hint, where, source, margin_us=HINT_MARGIN_US)
     return track
 
 
@@ -228,19 +228,18 @@ def _check_span(written: tuple[int, int] | None, chunk: EventChunk, where: Path 
         "damaged beyond what isolated-outlier removal repairs", path=where)
 
 
-def _overlap_advice(source: Source) -> str:
-    """What to do about fixes that miss the events: the source's own words where it has options for it."""
-    return str(getattr(source, "overlap_advice", None) or "check the clocks or the position file")
-
-
-def _check_overlap(pose_t: np.ndarray, span: tuple[int, int], where: Path | None, margin_us: int = 0,
-                   advice: str = "check the clocks or the position file") -> None:
+def _check_overlap(pose_t: np.ndarray, span: tuple[int, int], where: Path | None, source: Source,
+                   margin_us: int = 0) -> None:
+    """Refuse fixes that miss the events. A source with options for it (a GPS or time offset) names its
+    remedy as ``overlap_fix``; otherwise the message says what to check."""
     if pose_t[-1] + margin_us < span[0] or pose_t[0] - margin_us > span[1]:
-        raise SourceError(
-            f"position fixes ({_fmt_range(pose_t[0], pose_t[-1])}) do not overlap the events "
-            f"({_fmt_range(*span)}); {advice}",
-            path=where,
-        )
+        message = (f"position fixes ({_fmt_range(pose_t[0], pose_t[-1])}) do not overlap the events "
+                   f"({_fmt_range(*span)})")
+        remedy = getattr(source, "overlap_fix", None)
+        if remedy is None:
+            raise SourceError(f"{message}; check the clocks or the position file", path=where)
+        fix, fix_args = remedy
+        raise SourceError(message, path=where, fix=fix, fix_args=fix_args)
 
 
 def _fmt_time(t: int) -> str:

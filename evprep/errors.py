@@ -7,23 +7,26 @@ Anything else escaping the library is a bug in evprep and keeps its traceback.
 Messages name the file, the place in it and what was expected, e.g.
 ``outdoor_day1_data.bag: topic /davis/left/events: message 12: expected 13·n event bytes, got 27``.
 They name no command-line flags: the library does not know how it was called. An error that a flag can fix
-carries ``fix``, a key of the remedy (``"overwrite"``, ``"gps"``, …), and the CLI adds the advice for it.
+carries ``fix``, a key of the remedy (``"overwrite"``, ``"gps"``, …), and the CLI adds the advice for it;
+``fix_args`` holds the values that advice quotes (the offset in use, which topic option).
 """
 
 from __future__ import annotations
 
 import os
+from typing import Any
 
 
 class EvprepError(Exception):
     """Base class of every error evprep reports to the user."""
 
     def __init__(self, message: str, *, path: str | os.PathLike[str] | None = None, where: str | None = None,
-                 fix: str | None = None):
+                 fix: str | None = None, fix_args: dict[str, Any] | None = None):
         self.path = os.fspath(path) if path is not None else None
         self.where = where
         self.reason = message
         self.fix = fix
+        self.fix_args = dict(fix_args or {})
         parts = [p for p in (self.path, where, message) if p]
         super().__init__(": ".join(parts))
 

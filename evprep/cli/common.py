@@ -41,6 +41,16 @@ ADVICE = {
     "resume_or_out": "; pass --resume to continue it or choose another --out",
     "overwrite_descriptors": "; pass --overwrite to replace it",
     "allow_mismatch": "; pass --allow-mismatch to compare anyway",
+    "sensor_size": "; give --width and --height",
+    "gps_file": ": give --gps FILE (NMEA, GPX, NavSatFix bag or CSV)",
+    "choose_topic": "; choose one with --{option}-topic",
+    "gps_topic_bags_only": " (--gps-topic applies to bags only)",
+    "gps_offset_to_align": ": give --gps-offset SECONDS (added to the GPS times) to place the fixes on the event clock",
+    "gps_offset_clocks": "; align the clocks with --gps-offset SECONDS",
+    "gps_or_time_offset": "; shift the GPS times with --gps-offset SECONDS (now {gps_offset_s:+.6f} s) or the event "
+                          "times with --time-offset SECONDS",
+    "same_local_frame": ". Pass --same-local-frame if they really share one frame",
+    "only": " given with --only",
 }
 
 
@@ -51,7 +61,8 @@ def error_line(err: EvprepError) -> str:
     ``--device cuda, but torch sees no CUDA device``."""
     if err.fix == "device":
         return f"--device {getattr(err, 'device', '')}, but {err.reason}"
-    return str(err) + ADVICE.get(err.fix or "", "")
+    advice = ADVICE.get(err.fix or "", "")
+    return str(err) + (advice.format(**err.fix_args) if err.fix_args else advice)
 
 
 class _Interrupts:

@@ -182,6 +182,17 @@ def convert_h5(file: Path, output: Path, poses: Path | None, gps: Path | None, g
     click.echo(f"  layout {source.layout}, sensor {source.sensor_size[0]}x{source.sensor_size[1]}")
 
 
+def sensor_size_option(width: int | None, height: int | None, otherwise: str) -> tuple[int, int] | None:
+    """``--width``/``--height`` as a size: both or neither, positive and within uint16 coordinates."""
+    if width is None and height is None:
+        return None
+    if width is None or height is None:
+        raise ConfigError(f"give both --width and --height, or neither (then {otherwise})")
+    if not (0 < width <= 65536 and 0 < height <= 65536):
+        raise ConfigError(f"--width and --height must be between 1 and 65536, got {width}x{height}")
+    return width, height
+
+
 @click.command("events")
 @click.argument("file", type=click.Path(path_type=Path))
 @output_option("Recording file to write (.h5).")
@@ -199,9 +210,9 @@ def convert_events(file: Path, output: Path, gps: Path | None, gps_topic: str | 
                    overwrite: bool, quiet: bool) -> None:
     """Convert an event-camera file (AEDAT4, Prophesee RAW EVT2/EVT3 or DAT, Event Stream .es, CSV) with a GPS log."""
     from evprep.convert import convert as run_convert
-    from evprep.sources.camera_files import KIND_NAMES, open_camera_file, sensor_size_option
+    from evprep.sources.camera_files import KIND_NAMES, open_camera_file
 
-    size = sensor_size_option(width, height)
+    size = sensor_size_option(width, height, "the file's header gives the size")
     existing_file(file, "event file")
     with open_camera_file(file, gps=gps, gps_topic=gps_topic, gps_offset_s=gps_offset,
                           time_offset_s=None if time_offset is None else int(time_offset) / 1e6,
@@ -239,11 +250,7 @@ def convert_rosbag(bag: Path, output: Path, events_topic: str | None, gps_topic:
     from evprep.convert import convert as run_convert
     from evprep.sources.eventbag import RosbagSource
 
-    if (width is None) != (height is None):
-        raise ConfigError("give --width and --height together")
-    if width is not None and height is not None and (width <= 0 or height <= 0):
-        raise ConfigError(f"--width and --height must be positive, got {width}x{height}")
-    size = (width, height) if width is not None and height is not None else None
+    size = sensor_size_option(width, height, "the messages give the size")
     with RosbagSource(bag, events_topic=events_topic, gps_bag=gps_bag, gps_topic=gps_topic,
                       gps_offset_us=round(gps_offset * 1e6), sensor_size=size, progress=not quiet) as source:
         files = [bag] + ([gps_bag] if gps_bag else [])

@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 from tqdm import tqdm
 
-from evprep.cli.common import quiet_option
+from evprep.cli.common import BoundedInt, quiet_option
 from evprep.errors import ConfigError, SourceError
 
 
@@ -20,9 +20,9 @@ from evprep.errors import ConfigError, SourceError
 @click.option("--config", "config_file", type=click.Path(dir_okay=False, path_type=Path),
               help="TOML with [split] settings and [prepare] conversion options.  [default: pipelines/<DATASET>.toml "
                    "when this checkout has it]")
-@click.option("--workers", type=int, help="Local worker processes.  [default: one per core, at most one per "
+@click.option("--workers", type=BoundedInt(1), help="Local worker processes.  [default: one per core, at most one per "
               "recording]")
-@click.option("--threads-per-worker", type=int, help="Tasks run at once in each local worker.  [default: 1]")
+@click.option("--threads-per-worker", type=BoundedInt(1), help="Tasks run at once in each local worker.  [default: 1]")
 @click.option("--scheduler", metavar="ADDRESS", help="Use a running Dask cluster (tcp://HOST:PORT) instead of a "
               "local one.")
 @click.option("--only", "only", multiple=True, metavar="GLOB",
@@ -40,6 +40,9 @@ def prepare_cmd(dataset: str, root: Path, output: Path, config_file: Path | None
     from evprep.prepare import ClusterOptions, default_config, discover, load_prepare_options, prepare
     from evprep.split.config import build_config
 
+    if scheduler is not None and (workers is not None or threads_per_worker is not None):
+        raise ConfigError("--workers and --threads-per-worker size a local cluster; with --scheduler the cluster's "
+                          "own workers run the tasks")
     cluster = ClusterOptions(scheduler=scheduler, workers=workers, threads_per_worker=threads_per_worker)
     if no_split and split_anyway:
         raise ConfigError("--no-split and --split-anyway contradict each other; give one")

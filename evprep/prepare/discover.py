@@ -157,7 +157,7 @@ def discover(dataset: str, root: Path, options: dict[str, Any] | None = None,
     if only:
         jobs = [j for j in jobs if any(fnmatch.fnmatchcase(j.name, pattern) for pattern in only)]
         if not jobs:
-            raise ConfigError(f"no recording matches --only {' '.join(only)}", path=root)
+            raise ConfigError(f"no recording matches the patterns {' '.join(only)}", path=root, fix="only")
     if not jobs:
         raise InputError(f"no {dataset} recordings found ({WHAT_IS_FOUND[dataset]})", path=root)
     _check_unique(jobs, root)

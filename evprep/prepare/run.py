@@ -49,9 +49,9 @@ class ClusterOptions:
         for name in ("workers", "threads_per_worker"):
             value = getattr(self, name)
             if value is not None and value < 1:
-                raise ConfigError(f"--{name.replace('_', '-')} must be at least 1, got {value}")
+                raise ConfigError(f"{name} must be at least 1, got {value}")
         if self.scheduler is not None and (self.workers is not None or self.threads_per_worker is not None):
-            raise ConfigError("--workers and --threads-per-worker size a local cluster; with --scheduler the "
+            raise ConfigError("workers and threads_per_worker size a local cluster; with a scheduler the "
                               "cluster's own workers run the tasks")
 
 

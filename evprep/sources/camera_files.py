@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from evprep.errors import ConfigError, FormatError, SourceError
+from evprep.errors import FormatError, SourceError
 from evprep.events import EventChunk
 from evprep.geo import PoseTrack
 from evprep.recording import EVENT_CHUNK_ELEMENTS
@@ -216,8 +216,8 @@ class CameraFileSource(SourceBase):
             if plugin := self.header.details.get("plugin_name"):
                 hint = f" (camera plugin {plugin})"
             raise SourceError(
-                f"the {KIND_NAMES[self.kind]} file does not give the sensor size{hint}; pass --width and --height",
-                path=self.path,
+                f"the {KIND_NAMES[self.kind]} file does not give the sensor size{hint}", path=self.path,
+                fix="sensor_size",
             )
         self.sensor_size = sensor_size or self.header.sensor_size  # type: ignore[assignment]
         self.sensor_size_source = "options" if sensor_size else "header"
@@ -384,17 +384,14 @@ class CameraFileSource(SourceBase):
         return (min(d.start_t for d in defs) + self.time_offset_us, max(d.end_t for d in defs) + self.time_offset_us)
 
     @property
-    def overlap_advice(self) -> str:
-        """How to fix GPS times that miss the events (used in convert's refusal)."""
-        offset = self.gps_info.get("offset_us", 0) / 1e6
-        return (f"shift the GPS times with --gps-offset SECONDS (now {offset:+.6f} s) or the event times with "
-                "--time-offset SECONDS")
+    def overlap_fix(self) -> tuple[str, dict[str, Any]]:
+        """The remedy for GPS times that miss the events (``fix``, ``fix_args`` of convert's refusal)."""
+        return "gps_or_time_offset", {"gps_offset_s": self.gps_info.get("offset_us", 0) / 1e6}
 
     # -- poses, frames, provenance --------------------------------------------------------------------
     def poses(self) -> PoseTrack:
         if self.pose_loader is None:
-            raise SourceError("a recording needs positions: give --gps FILE (NMEA, GPX, NavSatFix bag or CSV)",
-                              path=self.path)
+            raise SourceError("a recording needs positions", path=self.path, fix="gps_file")
         return self.pose_loader()  # type: ignore[no-any-return]
 
     def frames(self) -> Iterator[Frame]:
@@ -446,17 +443,6 @@ def aedat4_cut_offset(path: Path) -> int | None:
     return off if off < size else None
 
 
-def sensor_size_option(width: int | None, height: int | None) -> tuple[int, int] | None:
-    """``--width``/``--height`` as a size: both or neither, positive and within uint16 coordinates."""
-    if width is None and height is None:
-        return None
-    if width is None or height is None:
-        raise ConfigError("give both --width and --height, or neither (then the file's header gives the size)")
-    if not (0 < width <= 65536 and 0 < height <= 65536):
-        raise ConfigError(f"--width and --height must be between 1 and 65536, got {width}x{height}")
-    return width, height
-
-
 def open_camera_file(
     path: Path,
     *,
@@ -473,8 +459,7 @@ def open_camera_file(
     from evprep.sources.gps_files import AlignedGps, GpsFile, aligned_gps_track
 
     if gps is None:
-        raise SourceError("a recording needs positions: give --gps FILE (NMEA, GPX, NavSatFix bag or CSV)",
-                          path=path)
+        raise SourceError("a recording needs positions", path=path, fix="gps_file")
     offset_us = int(round(time_offset_s * 1e6)) if time_offset_s is not None else 0
     source = CameraFileSource(path, sensor_size=sensor_size, time_offset_us=offset_us)
     events_absolute = source.absolute_time or time_offset_s is not None

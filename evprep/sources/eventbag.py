@@ -124,7 +124,8 @@ def find_topic(reader: Any, path: Path, topic: str | None, types: tuple[str, ...
     if not found:
         raise SourceError(f"no {what} topic ({wanted}); the bag has: {bag_topics(reader)}", path=path)
     if len(found) > 1:
-        raise SourceError(f"several {what} topics ({', '.join(found)}); choose one with {option}", path=path)
+        raise SourceError(f"several {what} topics ({', '.join(found)})", path=path, fix="choose_topic",
+                          fix_args={"option": option})
     conns = [c for c in reader.connections if c.topic == found[0]]
     return found[0], conns[0].msgtype, conns
 
@@ -157,7 +158,7 @@ class RosbagSource(SourceBase):
         self._reader, self.ros2 = open_any_bag(self.path)
         try:
             self.topic, self.msgtype, self._conns = find_topic(
-                self._reader, self.path, events_topic, EVENT_TYPES, "event", "--events-topic")
+                self._reader, self.path, events_topic, EVENT_TYPES, "event", "events")
             self.encoding, given_size = self._first_message()
             self.sensor_size = sensor_size or self._require_size(given_size)
         except Exception:
@@ -194,7 +195,7 @@ class RosbagSource(SourceBase):
     def _require_size(self, size: tuple[int, int]) -> tuple[int, int]:
         if size[0] <= 0 or size[1] <= 0:
             raise SourceError(f"topic {self.topic}: the messages give no sensor size (width {size[0]}, height "
-                              f"{size[1]}); give --width and --height", path=self.path)
+                              f"{size[1]})", path=self.path, fix="sensor_size")
         return size
 
     # -- events ---------------------------------------------------------------------------------------
@@ -344,7 +345,7 @@ class RosbagSource(SourceBase):
             self._gps_reader, ros2 = open_any_bag(self.gps_path)
             reader = self._gps_reader
         self.gps_topic, _type, conns = find_topic(reader, self.gps_path, self.gps_topic_option, (NAVSATFIX,), "GPS",
-                                                  "--gps-topic")
+                                                  "gps")
         with bag_read_errors(self.gps_path):
             track = navsatfix_track(reader, conns, self.gps_path, self.gps_topic, self._counts, ros2=ros2,
                                     offset_us=self.gps_offset_us)
@@ -353,8 +354,8 @@ class RosbagSource(SourceBase):
             shift = "shifted " if self.gps_offset_us else ""
             raise SourceError(
                 f"topic {self.gps_topic}: the {shift}GPS fixes ({fmt_time_range(track.t[0], track.t[-1])}) do not "
-                f"overlap the events of {self.path.name} ({fmt_time_range(*hint)}); "
-                "align the clocks with --gps-offset SECONDS", path=self.gps_path)
+                f"overlap the events of {self.path.name} ({fmt_time_range(*hint)})", path=self.gps_path,
+                fix="gps_offset_clocks")
         return track
 
     def frames(self) -> Iterator[Frame]:
@@ -418,8 +419,7 @@ def read_event_packets(path: Path, topic: str | None = None) -> list[EventPacket
     """Every parsed EventPacket of a bag's event topic (for tests and benchmarks: the whole list in memory)."""
     reader, ros2 = open_any_bag(Path(path))
     try:
-        _topic, _msgtype, conns = find_topic(reader, Path(path), topic, (EVENT_PACKET,), "EventPacket",
-                                            "--events-topic")
+        _topic, _msgtype, conns = find_topic(reader, Path(path), topic, (EVENT_PACKET,), "EventPacket", "events")
         with bag_read_errors(Path(path)):
             return [parse_event_packet(bytes(raw), ros2) for _c, _t, raw in reader.messages(connections=conns)]
     finally:

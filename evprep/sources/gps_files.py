@@ -98,7 +98,8 @@ def read_gps_file(path: Path, *, topic: str | None = None) -> GpsFile:
     path = Path(path)
     kind = detect_gps_kind(path)
     if topic is not None and kind not in ("bag", "bag2"):
-        raise SourceError(f"--gps-topic applies to bags only; this is a {kind.upper()} file", path=path)
+        raise SourceError(f"a GPS topic was given, but this is a {kind.upper()} file", path=path,
+                          fix="gps_topic_bags_only")
     if kind == "nmea":
         return _read_nmea(path)
     if kind == "gpx":
@@ -167,8 +168,8 @@ def _read_navsatfix_bag(path: Path, topic: str | None) -> GpsFile:
                 raise SourceError(f"no {ros1_name(NAVSATFIX)} topic; the bag has: {available_topics(reader)}",
                                   path=path)
             if len(topics) > 1:
-                raise SourceError(f"several {ros1_name(NAVSATFIX)} topics ({', '.join(topics)}); pick one with "
-                                  "--gps-topic", path=path)
+                raise SourceError(f"several {ros1_name(NAVSATFIX)} topics ({', '.join(topics)})", path=path,
+                                  fix="choose_topic", fix_args={"option": "gps"})
             topic = topics[0]
         elif topic not in topics:
             raise SourceError(f"no {ros1_name(NAVSATFIX)} topic {topic}; the bag has: {available_topics(reader)}",
@@ -247,9 +248,8 @@ def align_gps(gps: GpsFile, *, events_absolute: bool, events_clock: str, offset_
     else:
         gps_clock = "absolute UTC" if gps.absolute else "relative"
         raise SourceError(
-            f"cannot align the GPS ({gps_clock} times) with the events ({events_clock}): give --gps-offset "
-            "SECONDS (added to the GPS times) to place the fixes on the event clock",
-            path=gps.path,
+            f"cannot align the GPS ({gps_clock} times) with the events ({events_clock})", path=gps.path,
+            fix="gps_offset_to_align",
         )
     tr = gps.track
     shifted = PoseTrack(t=tr.t + offset, easting=tr.easting, northing=tr.northing, lat=tr.lat, lon=tr.lon,

@@ -95,8 +95,8 @@ def shared_tracks(recs: Sequence[Recording], same_local_frame: bool = False) -> 
     local = sorted(name for name, t in tracks.items() if t.crs == LOCAL_CRS)
     if len(local) > 1 and not same_local_frame:
         raise SplitError(f"{len(local)} recordings ({', '.join(local)}) have local coordinate frames (CRS local); "
-                         "each local frame belongs to its own recording, so their positions cannot be compared. "
-                         "Pass --same-local-frame if they really share one frame")
+                         "each local frame belongs to its own recording, so their positions cannot be compared",
+                         fix="same_local_frame")
     target = max(sorted(set(crss)), key=crss.count)
     out: dict[str, PoseTrack] = {}
     for name, track in tracks.items():

@@ -107,7 +107,7 @@ def test_bad_input_messages(in_tmp):
         "(now +0.000000 s) or the event times with --time-offset SECONDS", in_tmp)
     raw = real_file("faery/evt2.raw")
     bad([raw, "--gps", nmea], f"{raw}: the Prophesee RAW EVT 2.0 file does not give the sensor size (camera plugin "
-                              "hal_plugin_gen3_fx3); pass --width and --height", in_tmp)
+                              "hal_plugin_gen3_fx3); give --width and --height", in_tmp)
     bad([raw, "--gps", nmea, "--width", "640"],
         "give both --width and --height, or neither (then the file's header gives the size)", in_tmp)
     bad([raw, "--gps", nmea, "--width", "640", "--height", "480"],

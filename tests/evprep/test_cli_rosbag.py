@@ -130,7 +130,8 @@ def test_truncated_bags(here):
 
 
 def test_option_and_path_errors(here):
-    assert convert(EVT3_BAG, "--width", 640) == (1, "Error: give --width and --height together\n")
+    assert convert(EVT3_BAG, "--width", 640) == (1, (
+        "Error: give both --width and --height, or neither (then the messages give the size)\n"))
     assert convert("missing.bag") == (1, "Error: missing.bag: no such file or folder\n")
     (here / "notes.bag").write_text("hello world, this is text")
     assert convert("notes.bag") == (1, (

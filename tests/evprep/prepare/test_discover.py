@@ -140,9 +140,9 @@ def test_up_to_date_needs_same_inputs_options_and_output(tmp_path: Path):
 
 
 @pytest.mark.parametrize(("args", "message"), [
-    (["prepare", "mvsec", "{root}", "-o", "{out}", "--workers", "0"], "Error: --workers must be at least 1, got 0"),
+    (["prepare", "mvsec", "{root}", "-o", "{out}", "--workers", "0"], "Error: --workers: 0 is not in [1, inf]"),
     (["prepare", "mvsec", "{root}", "-o", "{out}", "--threads-per-worker", "0"],
-     "Error: --threads-per-worker must be at least 1, got 0"),
+     "Error: --threads-per-worker: 0 is not in [1, inf]"),
     (["prepare", "dsec", "{root}", "-o", "{out}"],
      "Error: unknown dataset 'dsec'; choose one of mvsec, ddd17, robotcar, brisbane, catalog"),
     (["prepare", "mvsec", "{root}/nothing", "-o", "{out}"], "Error: {root}/nothing: no such dataset folder"),

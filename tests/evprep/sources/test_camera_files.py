@@ -78,9 +78,9 @@ def test_real_raw_headers_carry_no_size_and_the_events_fit_a_vga_sensor():
     # the README's 1280x720 is the decoder's fallback; every event lies inside 640x480.
     header = detect_camera_file(real_file(FAERY_RAW))
     assert header.sensor_size is None and header.details["plugin_name"] == "hal_plugin_gen3_fx3"
-    with pytest.raises(SourceError, match=r"does not give the sensor size \(camera plugin hal_plugin_gen3_fx3\); "
-                                          r"pass --width and --height"):
+    with pytest.raises(SourceError, match=r"the sensor size \(camera plugin hal_plugin_gen3_fx3\)$") as err:
         CameraFileSource(real_file(FAERY_RAW))
+    assert err.value.fix == "sensor_size"  # the CLI adds "; give --width and --height"
     ev = read_all(CameraFileSource(real_file(FAERY_RAW), sensor_size=(640, 480)))
     assert len(ev) == 521_252 and int(ev.x.max()) == 639 and int(ev.y.max()) == 479
 
@@ -143,7 +143,7 @@ def test_csv_text_with_comments_seconds_and_a_header(tmp_path):
 def test_csv_needs_a_sensor_size(tmp_path):
     path = tmp_path / "ev.csv"
     path.write_text("1,2,3,1\n")
-    with pytest.raises(SourceError, match=r"ev.csv: the CSV text file does not give the sensor size; pass --width"):
+    with pytest.raises(SourceError, match=r"ev.csv: the CSV text file does not give the sensor size$"):
         CameraFileSource(path)
 
 

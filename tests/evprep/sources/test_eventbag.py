@@ -10,6 +10,7 @@ import pytest
 from click.testing import CliRunner
 
 from evprep.cli import main
+from evprep.cli.common import error_line
 from evprep.errors import SourceError
 from evprep.events import EventChunk
 from evprep.sources.caer import decode_polarity, device_time_us
@@ -297,9 +298,9 @@ def test_several_event_topics_must_be_chosen(tmp_path):
     packets = [Packet(T0_US * 1000 + k, b"", "evt3") for k in range(2)]
     bag = write_bag(tmp_path / "two", True, [packet_topic(packets, True, "/left/events"),
                                             packet_topic(packets, True, "/right/events")])
-    with pytest.raises(SourceError, match=r"several event topics \(/left/events, /right/events\); choose one with "
-                                          r"--events-topic$"):
+    with pytest.raises(SourceError, match=r"several event topics \(/left/events, /right/events\)$") as err:
         RosbagSource(bag)
+    assert error_line(err.value).endswith("(/left/events, /right/events); choose one with --events-topic")
     src = RosbagSource(bag, events_topic="/right/events")
     try:
         assert src.topic == "/right/events" and src.encoding == "evt3"

@@ -116,7 +116,7 @@ def test_alignment_rules():
     shifted = align_gps(gps, events_absolute=False, events_clock="relative", offset_s=-1.5)
     assert shifted.offset_us == -1_500_000 and np.array_equal(shifted.track.t, gps.track.t - 1_500_000)
     with pytest.raises(SourceError, match=r"cannot align the GPS \(absolute UTC times\) with the events \(RAW times "
-                                          r"are relative\): give --gps-offset SECONDS"):
+                                          r"are relative\)$"):
         align_gps(gps, events_absolute=False, events_clock="RAW times are relative", offset_s=None)
 
 
