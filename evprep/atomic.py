@@ -1,7 +1,9 @@
 """Outputs that appear under their final name only when complete: the one way evprep and evvpr publish files.
 
-A writer works on ``<name>.partial`` beside the final path and renames it into place when done
-(``os.replace``, atomic on one file system). Leaving the ``with`` block without publishing — an exception,
+A writer works on ``<name>.partial-<pid>`` beside the final path and renames it into place when done
+(``os.replace``, atomic on one file system). The name is the process's own, so that two runs writing the
+same file cannot delete or interleave into each other's partial file; partial files of processes that no
+longer run (a kill -9) are removed by the next writer. Leaving the ``with`` block without publishing — an exception,
 Ctrl-C — deletes the partial file (or folder), so an interrupted run never leaves anything that looks
 complete, and a rerun starts clean.
 
@@ -38,6 +40,7 @@ from evprep.errors import OutputError, OutputExistsError
 #: Free space kept in reserve beyond a write's own size (HDF5 metadata, the manifest, the rename).
 FREE_SPACE_MARGIN = 1 << 20
 PARTIAL_DIR_MARK = ".partial-"
+PARTIAL_FILE_MARK = ".partial-"
 
 #: Final outputs published by this process (for the CLI's message after an interrupt), and the outputs
 #: being written now (innermost last; it names the file in a "no space left" error raised by the OS).
@@ -132,7 +135,27 @@ def os_error_message(err: OSError) -> OutputError | None:
 
 
 def partial_path(path: Path) -> Path:
-    return path.with_name(path.name + ".partial")
+    """This process's partial file for ``path``."""
+    return path.with_name(f"{path.name}{PARTIAL_FILE_MARK}{os.getpid()}")
+
+
+def _pid_is_running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
+
+
+def remove_stale_partials(path: Path) -> None:
+    """Delete the partial files of ``path`` left by processes that are gone (and this process's own)."""
+    for candidate in path.parent.glob(f"{path.name}{PARTIAL_FILE_MARK}*"):
+        pid_text = candidate.name[len(path.name) + len(PARTIAL_FILE_MARK):]
+        if pid_text.isdigit() and (int(pid_text) == os.getpid() or not _pid_is_running(int(pid_text))):
+            candidate.unlink(missing_ok=True)
+    path.with_name(f"{path.name}.partial").unlink(missing_ok=True)  # the unsuffixed name of earlier versions
 
 
 def check_output(path: Path, overwrite: bool) -> None:
@@ -158,7 +181,7 @@ class PartialFileWriter:
         check_output(path, overwrite)
         self.path = path
         self.partial = partial_path(path)
-        self.partial.unlink(missing_ok=True)
+        remove_stale_partials(path)
         self._closed = False
         writing.append(path)
         return self.partial
@@ -212,7 +235,7 @@ def atomic_path(path: Path) -> Iterator[Path]:
     """``<name>.partial`` beside ``path``, renamed to ``path`` when the block completes and removed when it
     raises. (Writers that pick a format from the file name must be told the format explicitly.)"""
     tmp = partial_path(path)
-    tmp.unlink(missing_ok=True)
+    remove_stale_partials(path)
     try:
         yield tmp
         check_interrupted()

@@ -95,7 +95,7 @@ def test_convert_interrupted_then_rerun_is_identical(mvsec_input, tmp_path, sig)
         folder = tmp_path / f"run{k}"
         folder.mkdir()
         out = folder / "out.h5"
-        rc, err = interrupted([*argv, "-o", str(out)], folder, "out.h5.partial", sig, delay)
+        rc, err = interrupted([*argv, "-o", str(out)], folder, "out.h5.partial*", sig, delay)
         check_after(rc, err, sig, out, baseline)
         rerun = start([*argv, "-o", str(out), "--overwrite"])
         assert rerun.wait(timeout=240) == 0

@@ -96,7 +96,7 @@ def test_poses_are_interpolated_only_inside_the_gps_span(in_tmp):
 def bad(args, message, tmp):
     code, out = run("convert", "events", *args, "-o", "out.h5", "-q")
     assert (code, out) == (1, f"Error: {message}\n")
-    assert not (tmp / "out.h5").exists() and not list(tmp.glob("*.partial"))
+    assert not (tmp / "out.h5").exists() and not list(tmp.glob("*.partial*"))
 
 
 def test_bad_input_messages(in_tmp):

@@ -130,7 +130,7 @@ def test_no_overlap_between_gps_and_events(bags, tmp_path):
         "overlap the events (2017-09-22 21:50:00.156 to 2017-09-22 21:50:02.123 UTC); check the clocks or the "
         "position file\n"
     )
-    assert not (tmp_path / "out.h5").exists() and not (tmp_path / "out.h5.partial").exists()
+    assert not (tmp_path / "out.h5").exists() and not list(tmp_path.glob("out.h5.partial*"))
 
 
 def test_failed_run_never_leaves_the_final_name(bags, tmp_path):

@@ -81,7 +81,7 @@ def test_export_round_trip(tiny: Path, tmp_path: Path):
     data = shards.read_bin(row)
     png = cv2.imread(str(out / info["images"][0]["file"]), cv2.IMREAD_UNCHANGED)[..., ::-1]
     assert np.array_equal(png, ef_image(data.x, data.y, data.p, shards.sensor_size))
-    assert not (tmp_path / "vg.partial").exists()
+    assert not list(tmp_path.glob("*vg.partial*"))
 
 
 def test_export_frames_and_refusals(tiny: Path, tmp_path: Path):

@@ -151,7 +151,7 @@ def test_a_clock_jump_that_lasts_is_a_one_line_error_not_a_memory_error(tmp_path
             convert(src, tmp_path / "out.h5", progress=False, frames=False, source_files=[data])
     finally:
         src.close()
-    assert not (tmp_path / "out.h5").exists() and not (tmp_path / "out.h5.partial").exists()
+    assert not (tmp_path / "out.h5").exists() and not list(tmp_path.glob("out.h5.partial*"))
 
 
 # -- DDD17: one bad device timestamp ---------------------------------------------------------------

@@ -1,4 +1,7 @@
 import json
+import os
+import subprocess
+import sys
 
 import h5py
 import numpy as np
@@ -75,11 +78,19 @@ def test_a_failed_write_leaves_nothing(tmp_path):
     assert not out.exists() and not partial_path(out).exists()
 
 
-def test_a_stale_partial_file_is_replaced(tmp_path):
+def test_stale_partial_files_are_removed_and_a_live_writers_is_kept(tmp_path):
     out = tmp_path / "r.h5"
-    partial_path(out).write_bytes(b"half a file from a killed run")
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    killed = tmp_path / f"r.h5.partial-{dead.pid}"  # a kill -9 leftover: its process is gone
+    killed.write_bytes(b"half a file from a killed run")
+    legacy = tmp_path / "r.h5.partial"
+    legacy.write_bytes(b"the unsuffixed name of earlier versions")
+    live = tmp_path / f"r.h5.partial-{os.getppid()}"  # a running process writing the same output
+    live.write_bytes(b"still being written")
     write(out, events())
     assert out.exists() and not partial_path(out).exists()
+    assert not killed.exists() and not legacy.exists() and live.read_bytes() == b"still being written"
 
 
 def test_existing_output_is_refused_without_overwrite(tmp_path):

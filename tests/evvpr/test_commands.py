@@ -111,7 +111,7 @@ def test_embed_shards_writes_one_descriptor_per_bin_with_its_id(tiny_shards: Pat
         assert h5["id"][:].tolist() == train["id"].tolist()
         assert h5["role"][:].tolist() == train["role"].tolist()
         assert set(h5["split"].asstr()[:]) == {"train"}
-    assert not out.with_name("train.h5.partial").exists()
+    assert not list(out.parent.glob("train.h5.partial*"))
     with pytest.raises(OutputError) as err:
         embed_shards(init_dir / "init.pt", tiny_shards, out, "train")
     assert str(err.value) == f"{out}: output exists"  # the library names no flag

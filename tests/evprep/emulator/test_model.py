@@ -284,4 +284,4 @@ def test_v2e_writer_refuses_times_beyond_uint32(tmp_path) -> None:  # type: igno
     path = tmp_path / "long.h5"
     with V2eH5Writer(path, t_origin_us=0) as writer, pytest.raises(EvprepError, match="does not fit v2e's uint32"):
         writer.add_events(EventChunk.from_arrays([0], [0], [2**32 + 5], [1]))
-    assert not path.exists() and not (tmp_path / "long.h5.partial").exists()
+    assert not path.exists() and not list(tmp_path.glob("long.h5.partial*"))

@@ -195,7 +195,7 @@ def test_wrong_image_size_or_depth(tmp_path: Path, image: np.ndarray, message: s
     assert code == 1
     assert output.strip() == f"Error: {path}: {message}"
     assert not (tmp_path / "o.h5").exists()
-    assert not (tmp_path / "o.h5.partial").exists()
+    assert not list(tmp_path.glob("o.h5.partial*"))
 
 
 def test_csv_without_needed_columns(tmp_path: Path) -> None:

@@ -283,7 +283,7 @@ def test_plot_writes_a_png(split_dir: Path, tmp_path: Path) -> None:
     png = tmp_path / "split.png"
     assert run("plot", str(split_dir), "-o", str(png)) == (0, f"wrote {png}\n")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
-    assert not list(tmp_path.glob("*.partial"))
+    assert not list(tmp_path.glob("*.partial*"))
 
 
 def test_every_command_has_help() -> None:

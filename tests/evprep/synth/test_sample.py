@@ -59,7 +59,7 @@ def test_synth_writes_every_layout_and_reuses_it(tiny_all_formats):
         f"wrote {out / 'robotcar' / 'day1'}",
         f"wrote {out / 'brisbane' / 'day1.parquet'} and day1.nmea",
     ]
-    assert not list(out.rglob("*.partial"))
+    assert not list(out.rglob("*.partial*"))
     stamp = (out / "mvsec" / "day1_data.bag").stat().st_mtime_ns
     res = CliRunner().invoke(main, ["synth", "-o", str(out), "--preset", "tiny", "--formats", "mvsec"])
     assert res.exit_code == 0 and res.output.startswith(f"wrote {out / 'mvsec' / 'day1_data.bag'}")
