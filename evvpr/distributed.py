@@ -60,6 +60,15 @@ def gather_objects(world: World, obj: Any) -> list[Any]:
     return out
 
 
+def any_rank(world: World, flag: bool, device: torch.device) -> bool:
+    """True on every rank when ``flag`` is true on any (one process: ``flag``)."""
+    if not world.distributed:
+        return flag
+    value = torch.tensor([1.0 if flag else 0.0], device=device)
+    dist.all_reduce(value, op=dist.ReduceOp.MAX)
+    return bool(value.item())
+
+
 def barrier(world: World) -> None:
     if world.distributed:
         dist.barrier()

@@ -23,7 +23,8 @@ from __future__ import annotations
 import csv
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,7 +35,7 @@ from torch import nn
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from evprep.atomic import atomic_path, write_text_atomic
+from evprep.atomic import atomic_path, output_lock, write_text_atomic
 from evprep.errors import CheckpointError, ConfigError, OutputError, ShardError
 from evprep.shards import ShardSet
 from evvpr.checkpoint import (
@@ -60,7 +61,16 @@ from evvpr.data import (
     collate_tuples,
     open_shards,
 )
-from evvpr.distributed import World, barrier, close_world, gather_objects, init_world, sync_buffers, torch_device
+from evvpr.distributed import (
+    World,
+    any_rank,
+    barrier,
+    close_world,
+    gather_objects,
+    init_world,
+    sync_buffers,
+    torch_device,
+)
 from evvpr.errors import DivergedError
 from evvpr.evaluate import compute_descriptors, recall_table
 from evvpr.losses import batch_loss
@@ -345,15 +355,39 @@ def fit(shard_dir: Path, run_dir: Path, config: Config | None, *, resume: bool =
     if not world.main:
         log = lambda line: None  # noqa: E731 - one process speaks for the run
     try:
-        run = start_or_resume(shard_dir, Path(run_dir), config, resume=resume, resume_changes=resume_changes,
-                              changes_origin=changes_origin, device_name=device_name, progress=progress, log=log,
-                              world=world, threads=threads)
-        if run.state.finished:
-            log(f"run already finished ({run.state.stop_reason}); nothing to do")
-            return FitResult(run.run_dir, run.state.step, run.state.epoch, run.state.best_r5, run.state.stop_reason)
-        return train_epochs(run)
+        with run_lock(Path(run_dir), world):
+            run = start_or_resume(shard_dir, Path(run_dir), config, resume=resume, resume_changes=resume_changes,
+                                  changes_origin=changes_origin, device_name=device_name, progress=progress, log=log,
+                                  world=world, threads=threads)
+            if run.state.finished:
+                log(f"run already finished ({run.state.stop_reason}); nothing to do")
+                return FitResult(run.run_dir, run.state.step, run.state.epoch, run.state.best_r5,
+                                 run.state.stop_reason)
+            return train_epochs(run)
     finally:
         close_world(world)
+
+
+@contextmanager
+def run_lock(run_dir: Path, world: World) -> Iterator[None]:
+    """An exclusive lock on the run directory (``.<run>.lock`` beside it) for the whole training: a second
+    ``train`` into the same run, or a ``--resume`` while it trains, is refused instead of interleaving
+    checkpoints. Rank 0 takes it and every rank learns whether it did, so that a refused torchrun job stops
+    on all ranks rather than leaving the others waiting in a collective."""
+    refusal: OutputError | None = None
+    with ExitStack() as stack:
+        if world.main:
+            try:
+                run_dir.parent.mkdir(parents=True, exist_ok=True)
+                stack.enter_context(output_lock(run_dir))
+            except OutputError as err:
+                refusal = err
+        refused = gather_objects(world, refusal is not None)[0]
+        if refusal is not None:
+            raise refusal
+        if refused:
+            raise OutputError("rank 0 could not lock the run directory", path=run_dir)
+        yield
 
 
 def train_epochs(run: TrainingRun) -> FitResult:
@@ -531,7 +565,8 @@ def train_step(run: TrainingRun, tuple_batch: TupleBatch) -> float:
     loss = batch_loss(descriptors.float(), tuple_batch.negatives, mining.margin, mining.distance)
     run.optimiser.zero_grad(set_to_none=True)
     loss.backward()
-    # checked after backward: under DDP the gradients are all-reduced, so every rank sees a NaN and stops
+    # checked after backward: under DDP the gradients are all-reduced, so every rank sees a NaN gradient;
+    # a loss is each rank's own, so whether any rank's loss is not finite is agreed on before anyone stops
     grads = [p.grad for p in run.model.parameters() if p.grad is not None]
     if t.grad_clip > 0:
         grad_norm = torch.nn.utils.clip_grad_norm_(run.model.parameters(), t.grad_clip)
@@ -539,8 +574,9 @@ def train_step(run: TrainingRun, tuple_batch: TupleBatch) -> float:
         grad_norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads])) \
             if grads else torch.zeros(())
     value = float(loss.detach())
-    if not math.isfinite(value):
-        run.diverged(f"the loss is {value}", run.state.step + 1)
+    if any_rank(run.world, not math.isfinite(value), run.device):
+        run.diverged(f"the loss is {value}" if not math.isfinite(value) else "the loss of another rank is not finite",
+                     run.state.step + 1)
     if not bool(torch.isfinite(grad_norm)):
         run.diverged(f"the gradient norm is {float(grad_norm)}", run.state.step + 1)
     run.optimiser.step()

@@ -69,3 +69,34 @@ def test_two_process_gloo_training_stops_resumes_and_validates(tiny_shards, tmp_
     assert recalls is not None
     np.testing.assert_allclose([float(val[0][f"R@{n}"]) for n in (1, 5, 10, 20)],
                                [recalls[n] for n in (1, 5, 10, 20)], rtol=1e-5)
+
+
+NAN_ON_RANK_1 = """
+import os
+import evvpr.train
+if os.environ["RANK"] == "1":  # one rank's loss goes NaN; its gradients poison the all-reduce
+    real_loss = evvpr.train.batch_loss
+    evvpr.train.batch_loss = lambda *args, **kwargs: real_loss(*args, **kwargs) * float("nan")
+from evvpr.cli import main
+main(prog_name="evvpr")
+"""
+
+
+@pytest.mark.slow
+def test_a_nan_on_one_rank_stops_every_rank(tiny_shards, tmp_path):
+    """A loss that is not finite on one rank stops all of them at the same step (no rank is left waiting in a
+    collective), and nothing is saved from the poisoned weights: last.pt stays the one of step 0."""
+    script = tmp_path / "nan_on_rank_1.py"
+    script.write_text(NAN_ON_RANK_1)
+    out = tmp_path / "ddp"
+    sets = [a for s in SETTINGS for a in ("--set", s)]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(script),
+           "train", str(tiny_shards), "--out", str(out), "--config", TINY, "-q", *sets]
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300, check=False)
+    assert done.returncode != 0
+    said = done.stdout + done.stderr
+    assert "step 1 (epoch 1): the loss of another rank is not finite; training stopped without saving" in said
+    assert "step 1 (epoch 1): the loss is nan; training stopped without saving" in said
+    assert load_checkpoint(out / "last.pt")["state"]["step"] == 0  # the chunk's start, saved before the step
+    assert not (out / "best.pt").exists()

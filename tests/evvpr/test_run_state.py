@@ -5,6 +5,7 @@ a finished run, and the thread count (§2)."""
 from __future__ import annotations
 
 import csv
+import fcntl
 import shutil
 import zipfile
 from pathlib import Path
@@ -14,6 +15,7 @@ import torch
 from click.testing import CliRunner
 
 import evvpr.train
+from evprep import atomic
 from evprep.errors import CheckpointError, ConfigError
 from evvpr.checkpoint import content_digest, load_checkpoint, save_checkpoint
 from evvpr.cli import main
@@ -212,3 +214,19 @@ def test_threads(monkeypatch):
         torch.set_num_threads(before)
     r = run(["train", "x", "--out", "y", "--threads", "-1"])
     assert r.exit_code == 2 and "--threads" in r.output
+
+
+def test_a_second_training_into_one_run_is_refused(one_epoch, tiny_shards, tmp_path):
+    """The run directory is locked while a training writes it: a second ``train`` (or a ``--resume``) into
+    the same run is refused with one line and leaves the run as it was."""
+    run_dir = tmp_path / "run"
+    shutil.copytree(one_epoch, run_dir)
+    before = {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file()}
+    with open(atomic.lock_path(run_dir), "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)
+        held.write("4242\n")
+        held.flush()
+        r = run(["train", str(tiny_shards), "--out", str(run_dir), "--resume", "-q", "--set", "train.epochs=2"])
+    assert (r.exit_code, r.output) == (1, f"Error: {run_dir}: another evprep process (pid 4242) is writing this "
+                                          "output; wait for it to finish or choose another output\n")
+    assert {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file()} == before
