@@ -39,8 +39,8 @@ from evprep.errors import OutputError, OutputExistsError
 
 #: Free space kept in reserve beyond a write's own size (HDF5 metadata, the manifest, the rename).
 FREE_SPACE_MARGIN = 1 << 20
-PARTIAL_DIR_MARK = ".partial-"
-PARTIAL_FILE_MARK = ".partial-"
+#: Partial outputs are ``<name>.partial-<pid>`` (files) and ``.<name>.partial-<pid>`` (directories).
+PARTIAL_MARK = ".partial-"
 
 #: Final outputs published by this process (for the CLI's message after an interrupt), and the outputs
 #: being written now (innermost last; it names the file in a "no space left" error raised by the OS).
@@ -50,12 +50,12 @@ writing: list[Path] = []
 interrupted = threading.Event()
 
 
-def _inside_partial_dir(path: Path) -> bool:
-    return any(PARTIAL_DIR_MARK in part for part in path.parts)
+def _inside_partial(path: Path) -> bool:
+    return any(PARTIAL_MARK in part for part in path.parts)
 
 
 def _note_published(path: Path) -> None:
-    if not _inside_partial_dir(path):
+    if not _inside_partial(path):
         published.append(path)
 
 
@@ -130,13 +130,13 @@ def os_error_message(err: OSError) -> OutputError | None:
                     errno.EISDIR, errno.ENAMETOOLONG, errno.EMFILE, errno.EFBIG):
         return None
     name = err.filename if isinstance(err.filename, str) else None
-    where = Path(name) if name and not _inside_partial_dir(Path(name)) else (writing[0] if writing else name)
+    where = Path(name) if name and not _inside_partial(Path(name)) else (writing[0] if writing else name)
     return OutputError(os.strerror(code).lower(), path=where)
 
 
 def partial_path(path: Path) -> Path:
     """This process's partial file for ``path``."""
-    return path.with_name(f"{path.name}{PARTIAL_FILE_MARK}{os.getpid()}")
+    return path.with_name(f"{path.name}{PARTIAL_MARK}{os.getpid()}")
 
 
 def _pid_is_running(pid: int) -> bool:
@@ -151,8 +151,8 @@ def _pid_is_running(pid: int) -> bool:
 
 def remove_stale_partials(path: Path) -> None:
     """Delete the partial files of ``path`` left by processes that are gone (and this process's own)."""
-    for candidate in path.parent.glob(f"{path.name}{PARTIAL_FILE_MARK}*"):
-        pid_text = candidate.name[len(path.name) + len(PARTIAL_FILE_MARK):]
+    for candidate in path.parent.glob(f"{path.name}{PARTIAL_MARK}*"):
+        pid_text = candidate.name[len(path.name) + len(PARTIAL_MARK):]
         if pid_text.isdigit() and (int(pid_text) == os.getpid() or not _pid_is_running(int(pid_text))):
             candidate.unlink(missing_ok=True)
     path.with_name(f"{path.name}.partial").unlink(missing_ok=True)  # the unsuffixed name of earlier versions
@@ -232,7 +232,7 @@ class PartialFileWriter:
 
 @contextmanager
 def atomic_path(path: Path) -> Iterator[Path]:
-    """``<name>.partial`` beside ``path``, renamed to ``path`` when the block completes and removed when it
+    """This process's partial file beside ``path``, renamed to ``path`` when the block completes and removed when it
     raises. (Writers that pick a format from the file name must be told the format explicitly.)"""
     tmp = partial_path(path)
     remove_stale_partials(path)
@@ -297,7 +297,7 @@ def output_lock(path: Path) -> Iterator[None]:
 
 
 def _stale_siblings(path: Path) -> list[Path]:
-    return sorted(path.parent.glob(f".{path.name}{PARTIAL_DIR_MARK}*")) + sorted(
+    return sorted(path.parent.glob(f".{path.name}{PARTIAL_MARK}*")) + sorted(
         path.parent.glob(f".{path.name}.old-*"))
 
 
@@ -314,7 +314,7 @@ def atomic_directory(path: Path) -> Iterator[Path]:
     with output_lock(path):
         for stale in _stale_siblings(path):
             shutil.rmtree(stale, ignore_errors=True)
-        tmp = path.with_name(f".{path.name}{PARTIAL_DIR_MARK}{os.getpid()}")
+        tmp = path.with_name(f".{path.name}{PARTIAL_MARK}{os.getpid()}")
         writing.insert(0, path)
         try:
             try:
