@@ -6,6 +6,12 @@ route (positions, heights and polarities drawn from the route seed), seen by a s
 same place gives similar events on every traversal, different places give different ones, so a model
 can actually learn something from it. GPS (10 Hz, UTM 18N around West Philadelphia, ~0.5 m noise),
 the traversal's speed wobble and the sensor noise come from the traversal seed.
+
+:func:`make_learning_dataset` is the world in which training must beat the untrained network: a wide
+view with sparse stripes (a place is a pattern that positives within λ share), a day database and a
+"night" query traversal whose contrast is inverted (every stripe fires the other polarity, only its lower
+half is lit) and whose background noise is higher. A random network matches the two conditions only
+partly; a trained one learns what stays the same. ``tests/evvpr/test_learning.py`` holds the numbers.
 """
 
 from __future__ import annotations
@@ -21,7 +27,6 @@ from evprep.split.config import SplitConfig
 
 CRS = "EPSG:32618"
 ORIGIN_E, ORIGIN_N = 483_497.0, 4_422_470.0
-M_PER_PX = 0.02  # along-route metres per pixel column of the stripe world
 T0_US = 1_600_000_000_000_000
 
 
@@ -35,6 +40,8 @@ class TinyRoute:
     events_per_step: int = 60
     frame_hz: float = 20.0
     gps_hz: float = 10.0
+    m_per_px: float = 0.02  # along-route metres per pixel column: the view is sensor width × this
+    stripe_gap_m: tuple[float, float] = (0.05, 0.4)  # uniform range of the gap between neighbouring stripes
 
     @property
     def length_m(self) -> float:
@@ -53,7 +60,8 @@ def route_xy(route: TinyRoute, s: np.ndarray) -> np.ndarray:
 def stripe_world(route: TinyRoute, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Stripes along the route: position (m), top row, bottom row, polarity."""
     rng = np.random.default_rng([seed, 7])
-    gaps = rng.uniform(0.05, 0.4, int(route.length_m / 0.05))
+    low, high = route.stripe_gap_m
+    gaps = rng.uniform(low, high, int(route.length_m / low))
     pos = np.cumsum(gaps)
     pos = pos[pos < route.length_m]
     height = route.sensor_size[1]
@@ -62,7 +70,19 @@ def stripe_world(route: TinyRoute, seed: int) -> tuple[np.ndarray, np.ndarray, n
     return pos, top, np.minimum(bottom, height), rng.integers(0, 2, len(pos)).astype(np.uint8)
 
 
-def write_traversal(path: Path, route: TinyRoute, *, seed: int, traversal: int, laps: float, frames: bool) -> Path:
+@dataclass(frozen=True)
+class TinyCondition:
+    name: str = "day"
+    inverted: bool = False  # the stripes fire the opposite polarity, and only the lower half of each is lit
+    noise_fraction: float = 0.1  # share of the events that are background activity (anywhere on the sensor)
+
+
+DAY = TinyCondition()
+NIGHT = TinyCondition("night", inverted=True, noise_fraction=0.3)
+
+
+def write_traversal(path: Path, route: TinyRoute, *, seed: int, traversal: int, laps: float, frames: bool,
+                    condition: TinyCondition = DAY) -> Path:
     rng = np.random.default_rng([seed, traversal])
     width, height = route.sensor_size
     duration_s = laps * route.length_m / route.speed_mps
@@ -75,7 +95,7 @@ def write_traversal(path: Path, route: TinyRoute, *, seed: int, traversal: int, 
     t0 = T0_US + traversal * 3_600_000_000
 
     xs, ys, ts, ps = [], [], [], []
-    half_view = width / 2 * M_PER_PX
+    half_view = width / 2 * route.m_per_px
     for k in range(n_steps):
         here = np.mod(s[k], route.length_m)
         rel = np.mod(stripes - here + half_view, route.length_m)
@@ -83,14 +103,19 @@ def write_traversal(path: Path, route: TinyRoute, *, seed: int, traversal: int, 
         n_ev = rng.poisson(route.events_per_step)
         if len(visible):
             pick = visible[rng.integers(0, len(visible), n_ev)]
-            col = (rel[pick] / M_PER_PX).astype(np.int64)
-            row = rng.integers(top[pick], np.maximum(bottom[pick], top[pick] + 1))
-            pol = polarity[pick]
+            col = (rel[pick] / route.m_per_px).astype(np.int64)
+            if condition.inverted:
+                lit = (top[pick] + bottom[pick]) // 2
+                row = rng.integers(lit, np.maximum(bottom[pick], lit + 1))
+                pol = 1 - polarity[pick]
+            else:
+                row = rng.integers(top[pick], np.maximum(bottom[pick], top[pick] + 1))
+                pol = polarity[pick]
         else:
             col = rng.integers(0, width, n_ev)
             row = rng.integers(0, height, n_ev)
             pol = rng.integers(0, 2, n_ev).astype(np.uint8)
-        noise = rng.random(n_ev) < 0.1  # background activity
+        noise = rng.random(n_ev) < condition.noise_fraction  # background activity
         col = np.where(noise, rng.integers(0, width, n_ev), col)
         xs.append(np.clip(col, 0, width - 1))
         ys.append(np.clip(row, 0, height - 1))
@@ -116,7 +141,9 @@ def write_traversal(path: Path, route: TinyRoute, *, seed: int, traversal: int, 
                 rel = np.mod(stripes - here + half_view, route.length_m)
                 img = np.full((height, width), 90, np.uint8)
                 for j in np.flatnonzero(rel < 2 * half_view):
-                    img[top[j] : bottom[j], int(rel[j] / M_PER_PX)] = 220 if polarity[j] else 20
+                    lit = (top[j] + bottom[j]) // 2 if condition.inverted else top[j]
+                    bright = bool(polarity[j]) != condition.inverted
+                    img[lit : bottom[j], int(rel[j] / route.m_per_px)] = 220 if bright else 20
                 images[i] = img
             writer.add_frames(t0 + frame_t, images)
         writer.set_poses(track)
@@ -146,14 +173,39 @@ def make_tiny_dataset(
     return out
 
 
-def tiny_config(*, seed: int = 0, frames: bool = True) -> SplitConfig:
+def tiny_config(*, seed: int = 0, frames: bool = True, queries: str = "random:0.25") -> SplitConfig:
     """The split settings of :func:`make_tiny_dataset` (small cells for a 300 m loop, small shards)."""
     from evprep.split.config import build_config
 
     return build_config(
         window="time:100ms", min_events=10, cell_m=30.0, test_fraction=0.3, lambda_m=10.0, delta_m=25.0, phi_m=20.0,
-        random_negatives=20, hard_negatives=5, seed=seed, shard_bins=128, frames=frames,
+        random_negatives=20, hard_negatives=5, seed=seed, shard_bins=128, frames=frames, queries=queries,
     )
+
+
+#: The learning world's route: the 300 m loop seen 19.2 m wide (0.3 m per column) with a stripe every
+#: 0.5–3 m, so a 64-column view holds ~11 stripes and two bins λ = 10 m apart share about half of them.
+LEARNING_ROUTE = TinyRoute(m_per_px=0.3, stripe_gap_m=(0.5, 3.0))
+
+
+def make_learning_dataset(directory: Path, *, seed: int = 0, laps: float = 2.0, overwrite: bool = True) -> Path:
+    """A day traversal (the database) and a night one (the queries) of :data:`LEARNING_ROUTE`, split like
+    :func:`make_tiny_dataset` but with the night recording as the only queries, so that every training
+    positive is a cross-condition pair. Recordings in ``directory/recordings``, shards (returned) in
+    ``directory/shards``: about 290 database bins and 290 queries for training, 180 + 190 for the test.
+    """
+    from evprep.split.pipeline import build_split
+
+    directory = Path(directory)
+    rec_dir = directory / "recordings"
+    rec_dir.mkdir(parents=True, exist_ok=True)
+    paths = [write_traversal(rec_dir / f"{cond.name}{k}.h5", LEARNING_ROUTE, seed=seed, traversal=k, laps=laps,
+                             frames=False, condition=cond)
+             for k, cond in enumerate((DAY, NIGHT))]
+    out = directory / "shards"
+    build_split(paths, out, tiny_config(seed=seed, frames=False, queries="night*"), overwrite=overwrite,
+                progress=False)
+    return out
 
 
 def write_straight_drive(

@@ -144,7 +144,7 @@ def test_paper_config_uses_the_paper_forms_and_the_small_configs_keep_todays():
     root = Path(__file__).resolve().parents[2] / "pipelines"
     paper = load_config(root / "event_vpr.toml").model
     assert (paper.netvlad_init, paper.est_measure) == ("paper", "paper")
-    for name in ("quickstart.toml", "tiny.toml", "recipes/sample.toml"):
+    for name in ("quickstart.toml", "tiny.toml", "learning.toml", "recipes/sample.toml"):
         model = load_config(root / name).model
         assert (model.netvlad_init, model.est_measure) == ("v1", "reference"), name
     assert (Config().model.netvlad_init, Config().model.est_measure) == ("v1", "reference")
