@@ -104,13 +104,9 @@ def write_traversal(path: Path, route: TinyRoute, *, seed: int, traversal: int, 
         if len(visible):
             pick = visible[rng.integers(0, len(visible), n_ev)]
             col = (rel[pick] / route.m_per_px).astype(np.int64)
-            if condition.inverted:
-                lit = (top[pick] + bottom[pick]) // 2
-                row = rng.integers(lit, np.maximum(bottom[pick], lit + 1))
-                pol = 1 - polarity[pick]
-            else:
-                row = rng.integers(top[pick], np.maximum(bottom[pick], top[pick] + 1))
-                pol = polarity[pick]
+            lit = (top[pick] + bottom[pick]) // 2 if condition.inverted else top[pick]
+            row = rng.integers(lit, np.maximum(bottom[pick], lit + 1))
+            pol = polarity[pick] ^ np.uint8(condition.inverted)
         else:
             col = rng.integers(0, width, n_ev)
             row = rng.integers(0, height, n_ev)
@@ -160,16 +156,24 @@ def make_tiny_dataset(
     Defaults: 2 traversals of a 300 m loop, 100 ms bins → about 600 bins, about 1,200 events per bin,
     train and test splits with database bins and queries (most with positives), several shards per split.
     """
+    drives = [(f"trav{k}", DAY) for k in range(traversals)]
+    return _write_and_split(Path(directory), route or TinyRoute(), drives, seed=seed, laps=laps, frames=frames,
+                            config=tiny_config(seed=seed, frames=frames), overwrite=overwrite)
+
+
+def _write_and_split(directory: Path, route: TinyRoute, drives: list[tuple[str, TinyCondition]], *, seed: int,
+                     laps: float, frames: bool, config: SplitConfig, overwrite: bool) -> Path:
+    """Traversal k of ``drives`` (name, condition) as ``directory/recordings/<name>.h5``, split into
+    ``directory/shards`` (returned)."""
     from evprep.split.pipeline import build_split
 
-    route = route or TinyRoute()
-    directory = Path(directory)
     rec_dir = directory / "recordings"
     rec_dir.mkdir(parents=True, exist_ok=True)
-    paths = [write_traversal(rec_dir / f"trav{k}.h5", route, seed=seed, traversal=k, laps=laps, frames=frames)
-             for k in range(traversals)]
+    paths = [write_traversal(rec_dir / f"{name}.h5", route, seed=seed, traversal=k, laps=laps, frames=frames,
+                             condition=condition)
+             for k, (name, condition) in enumerate(drives)]
     out = directory / "shards"
-    build_split(paths, out, tiny_config(seed=seed, frames=frames), overwrite=overwrite, progress=False)
+    build_split(paths, out, config, overwrite=overwrite, progress=False)
     return out
 
 
@@ -194,18 +198,9 @@ def make_learning_dataset(directory: Path, *, seed: int = 0, laps: float = 2.0, 
     positive is a cross-condition pair. Recordings in ``directory/recordings``, shards (returned) in
     ``directory/shards``: about 290 database bins and 290 queries for training, 180 + 190 for the test.
     """
-    from evprep.split.pipeline import build_split
-
-    directory = Path(directory)
-    rec_dir = directory / "recordings"
-    rec_dir.mkdir(parents=True, exist_ok=True)
-    paths = [write_traversal(rec_dir / f"{cond.name}{k}.h5", LEARNING_ROUTE, seed=seed, traversal=k, laps=laps,
-                             frames=False, condition=cond)
-             for k, cond in enumerate((DAY, NIGHT))]
-    out = directory / "shards"
-    build_split(paths, out, tiny_config(seed=seed, frames=False, queries="night*"), overwrite=overwrite,
-                progress=False)
-    return out
+    return _write_and_split(Path(directory), LEARNING_ROUTE, [("day0", DAY), ("night1", NIGHT)], seed=seed,
+                            laps=laps, frames=False, config=tiny_config(seed=seed, frames=False, queries="night*"),
+                            overwrite=overwrite)
 
 
 def write_straight_drive(

@@ -14,11 +14,11 @@ def _events(path):
         return rec.events_at(0, rec.n_events)
 
 
-def _on_share(events) -> np.ndarray:
-    """Share of ON events in each 50 ms × column cell (NaN where there are none)."""
-    cell = ((events.t - events.t[0]) // 50_000) * 64 + events.x
-    n = np.bincount(cell, minlength=40 * 64)[: 40 * 64]
-    on = np.bincount(cell, weights=events.p, minlength=40 * 64)[: 40 * 64]
+def _on_share(events, cells: int = 100 * LEARNING_ROUTE.sensor_size[0]) -> np.ndarray:
+    """Share of ON events in each 50 ms × column cell of the first 5 s (NaN where there are none)."""
+    cell = ((events.t - events.t[0]) // 50_000) * LEARNING_ROUTE.sensor_size[0] + events.x
+    n = np.bincount(cell, minlength=cells)
+    on = np.bincount(cell, weights=events.p, minlength=cells)
     with np.errstate(invalid="ignore"):
         return on / n
 
