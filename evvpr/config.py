@@ -43,7 +43,8 @@ class ModelConfig:
     input: Literal["reference", "custom"] = "reference"
     crop: str = "none"
     resize: str = "none"
-    resize_mode: Literal["nearest", "bilinear"] = "nearest"
+    # "events" [ours]: crop and resize the events' coordinates, then build the grid at the resized size
+    resize_mode: Literal["nearest", "bilinear", "events"] = "nearest"
     # per-sample scaling of the network input: "none" [ref] or "rms" (root mean square)
     normalize: Literal["none", "rms"] = "none"
     backbone: Backbone = "resnet34"

@@ -27,6 +27,8 @@ from functools import cached_property
 
 import numpy as np
 
+from evprep.synth import render_kernel
+
 WIDTH, HEIGHT = 346, 260
 TEX_M = 0.1  # facade and road texture resolution (m per texel)
 FACADE_H_M = 16.0  # texture height of the facades
@@ -354,6 +356,30 @@ class Town:
         ``camera`` replaces the town's DAVIS camera (e.g. RobotCar's Bumblebee: other size and field of view).
         """
         cam = camera or self.camera
+        if render_kernel.HAVE_NUMBA:
+            img = self._render_compiled(s, lateral, yaw, cond, lamp_phase, cam)
+        else:
+            img = self._render_numpy(s, lateral, yaw, cond, lamp_phase, cam)
+        if cond.streaks > 0 and rng is not None:
+            img = _rain_streaks(img, cond.streaks, rng)
+        return img
+
+    def _render_compiled(self, s: float, lateral: float, yaw: float, cond: Condition, lamp_phase: float,
+                         cam: CameraModel) -> np.ndarray:
+        """:meth:`_render_numpy` in one compiled pass over the pixels (evprep/synth/render_kernel.py)."""
+        footprint_1m = 1.0 / ((cam.width / 2) / np.tan(np.radians(cam.hfov_deg) / 2))
+        out = np.empty(cam.width * cam.height, np.float32)
+        light = render_kernel.light_params(cond.sky, cond.ambient, cond.contrast, cond.headlights, cond.lamps,
+                                           cond.lit_above, cond.fog_m)
+        scene = (float(self.half_width), float(cam.height_m), float(footprint_1m), TEX_M, FACADE_H_M, MIP_LEVELS,
+                 LAMP_SPACING_M, LAMP_HEIGHT_M, float(lamp_phase))
+        render_kernel.render_pixels(cam.rays, (float(s), float(lateral), float(np.cos(yaw)), float(np.sin(yaw))),
+                                    scene, light, self._facade_albedo.arrays, self._facade_emission.arrays,
+                                    self._road.arrays, out)
+        return out.reshape(cam.height, cam.width)
+
+    def _render_numpy(self, s: float, lateral: float, yaw: float, cond: Condition, lamp_phase: float,
+                      cam: CameraModel) -> np.ndarray:
         d = cam.rays
         footprint_1m = 1.0 / ((cam.width / 2) / np.tan(np.radians(cam.hfov_deg) / 2))
         cy, sy = np.cos(yaw), np.sin(yaw)
@@ -420,10 +446,7 @@ class Town:
             k = np.exp(-dist / cond.fog_m).astype(np.float32)
             k[dist >= 400] = 0.0
             out = out * k + fog_level * (1 - k)
-        img = out.reshape(cam.height, cam.width)
-        if cond.streaks > 0 and rng is not None:
-            img = _rain_streaks(img, cond.streaks, rng)
-        return img
+        return out.reshape(cam.height, cam.width)
 
 
 class Atlas:
@@ -435,6 +458,11 @@ class Atlas:
         self.offsets = np.concatenate([[0], np.cumsum(self.rows * self.cols)[:-1]]).astype(np.int64)
         # one spare texel so the +1 neighbours of the last texel stay inside the array
         self.flat = np.concatenate([t.ravel() for t in textures] + [np.zeros(1, np.float32)]).astype(np.float32)
+
+    @property
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(rows, cols, offsets, flat): what the compiled renderer samples."""
+        return self.rows, self.cols, self.offsets, self.flat
 
     def sample(self, tex: np.ndarray, row: np.ndarray, col: np.ndarray) -> np.ndarray:
         """Bilinear sample of texture ``tex[i]`` at (row, col) in its texels; sky wherever a corner is sky."""

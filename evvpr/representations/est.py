@@ -136,6 +136,8 @@ class EST(nn.Module):
             lo = lo.long()
             for c in range(c_count):
                 i = lo - c * self.resolution
-                values = weight * torch.lerp(table[i], table[i + 1], frac)
+                # index_select, not table[i]: the gradient of advanced indexing accumulates with atomic adds on
+                # CPU threads (a different sum each run); index_select's backward sums in a fixed order
+                values = weight * torch.lerp(table.index_select(0, i), table.index_select(0, i + 1), frac)
                 grid.index_add_(0, base + w * h * c, values)
         return grid.view(batch.batch_size, planes, h, w)

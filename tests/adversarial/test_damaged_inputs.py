@@ -29,9 +29,11 @@ PROCESS_SAMPLE = [CASES[k] for k in np.random.default_rng(15).choice(len(CASES),
     next(c for c in CASES if c.id.startswith("robotcar:stereo/centre/*.png payload"))]
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=2)
 @pytest.mark.parametrize("case", PROCESS_SAMPLE, ids=[c.id for c in PROCESS_SAMPLE])
 def test_the_contract_holds_in_a_real_process(case, samples, tmp_path):
+    """Slow because: each case runs `python -m evprep` as a real process, so what C libraries (libpng, HDF5) print
+    straight to the stderr file descriptor is seen; the CliRunner test above cannot see it."""
     argv, outputs = case.make(samples, tmp_path)
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     done = subprocess.run([sys.executable, "-m", "evprep", *argv], capture_output=True, text=True, env=env,

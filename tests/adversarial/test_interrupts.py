@@ -24,7 +24,7 @@ from tests.evprep.split.test_cli_split import HAND_FLAGS
 ROOT = Path(__file__).resolve().parents[2]
 SEED = 15
 POINTS = 2  # interrupt points per command and signal (each costs two process starts)
-pytestmark = pytest.mark.slow
+pytestmark = pytest.mark.slow(seconds=12)  # per test, measured under the 2-worker suite
 
 
 def start(argv: list[str]) -> subprocess.Popen[str]:
@@ -86,6 +86,8 @@ def delays() -> list[float]:
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT], ids=["kill-9", "sigint"])
 def test_convert_interrupted_then_rerun_is_identical(mvsec_input, tmp_path, sig):
+    """Slow because: it starts real `python -m evprep convert` processes, sends them kill -9 or SIGINT while they
+    write and reruns them; an in-process test can be neither killed nor seen to exit 130."""
     data, gt = mvsec_input
     base = tmp_path / "base.h5"
     argv = ["convert", "mvsec", str(data), "--gt", str(gt), "-q"]
@@ -104,6 +106,8 @@ def test_convert_interrupted_then_rerun_is_identical(mvsec_input, tmp_path, sig)
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT], ids=["kill-9", "sigint"])
 def test_split_interrupted_then_rerun_is_identical(tmp_path, sig):
+    """Slow because: real `python -m evprep split` processes get kill -9 or SIGINT while they write (an --overwrite
+    of an older result too) and are rerun; an in-process test can be neither killed nor seen to exit 130."""
     from tests.adversarial.samples import write_hand_made
 
     a, b = write_hand_made(tmp_path / "rec")

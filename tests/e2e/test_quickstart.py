@@ -27,8 +27,10 @@ def run(cli, args):
     return res.output
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=32)
 def test_small_sample_trains_and_evaluates_trained_and_untrained(tmp_path):
+    """Slow because: it renders the `small` preset's two traversals and runs every command of the chain on them; only
+    the whole chain shows that each step reads what the one before wrote."""
     raw, recs, shards, runs = tmp_path / "raw", tmp_path / "recordings", tmp_path / "shards", tmp_path / "runs"
     out = run(evprep, ["synth", "-o", raw, "--preset", "small", "-j", "2"])
     assert [line.split(" (")[0] for line in out.splitlines()] == [

@@ -39,8 +39,10 @@ def _recalls(run: Path) -> dict[str, dict]:
     return {r["recording"]: r for r in rows}
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=600)
 def test_quickstart_trains_a_network_that_beats_the_untrained_one(tmp_path):
+    """Slow because: it runs pipelines/quickstart.sh twice as a user runs it, on the quickstart preset; only that
+    much training shows the README's margin, and only the real script shows that its second run reuses every step."""
     free = shutil.disk_usage(tmp_path).free
     if free < DISK_NEEDED:
         pytest.skip(f"the quickstart writes ~5 GB; only {free / 1024**3:.1f} GB free under {tmp_path}")

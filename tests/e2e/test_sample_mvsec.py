@@ -7,8 +7,10 @@ from evprep.cli import main
 from evprep.recording import Recording
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=3)
 def test_tiny_sample_converts_and_summarises(tmp_path):
+    """Slow because: `evprep synth` renders and emulates a real 20 m traversal before the conversion; the converter
+    tests on hand-made bags cannot show that the sample a user first runs converts and summarises."""
     runner = CliRunner()
     res = runner.invoke(main, ["synth", "-o", str(tmp_path), "--preset", "tiny"])
     assert res.exit_code == 0, res.output

@@ -15,6 +15,7 @@ from evprep.events import EventChunk
 from evprep.recording import open_recording
 from evprep.shards import ShardSet
 from evprep.sources.camera_files import CameraFileSource
+from tests.cli import evprep as run
 from tests.evprep.realdata import real_file
 
 AEDAT4 = "tonic/sample.aedat4"
@@ -22,11 +23,6 @@ NMEA = "nmea/leaflet_nmealayer_test.nmea"
 EVENTS_T0_US = 1_605_537_493_718_345  # first event of sample.aedat4
 GPS_T0_US = 1_460_384_357_000_000  # first fix of the drive (14:19:17 UTC)
 GPS_OFFSET_S = 145_152_956.5  # puts the events 180.2 s after the first fix
-
-
-def run(*args):
-    result = CliRunner().invoke(main, [str(a) for a in args])
-    return result.exit_code, result.output
 
 
 @pytest.fixture

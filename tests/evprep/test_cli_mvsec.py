@@ -3,12 +3,11 @@
 import json
 
 import pytest
-from click.testing import CliRunner
 from rosbags.rosbag1 import Writer
 
-from evprep.cli import main
 from evprep.sources.rosmsgs import IMAGE, typestore
 from evprep.synth.mvsec_writer import GpsFixes, write_mvsec_gt_bag
+from tests.cli import evprep as run
 from tests.evprep.mvsec_fixtures import make_case, write_case
 
 
@@ -18,11 +17,6 @@ def bags(tmp_path, monkeypatch):
     case = make_case()
     write_case(tmp_path, case)
     return case
-
-
-def run(*args):
-    result = CliRunner().invoke(main, [str(a) for a in args])
-    return result.exit_code, result.output
 
 
 def convert(data, gt="seq_gt.bag", *extra):

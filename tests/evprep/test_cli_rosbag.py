@@ -7,12 +7,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
 
-from evprep.cli import main
 from evprep.recording import Recording
 from evprep.sources.evt3 import decode_per_word
 from evprep.synth.eventbag_writer import Packet, packet_topic, write_bag
+from tests.cli import evprep as run
 from tests.evprep.realdata import real_file
 from tests.evprep.sources.test_eventbag import EVT3_OFFSET_S, LIBCAER_OFFSET_S, read_packets
 
@@ -25,11 +24,6 @@ GPS_BAG = real_file("rosbags/rl_test1.bag")
 def here(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     return tmp_path
-
-
-def run(*args: object) -> tuple[int, str]:
-    result = CliRunner().invoke(main, [str(a) for a in args])
-    return result.exit_code, result.output
 
 
 def convert(bag: object, *extra: object) -> tuple[int, str]:

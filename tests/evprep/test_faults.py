@@ -11,23 +11,17 @@ import sys
 from pathlib import Path
 
 import pytest
-from click.testing import CliRunner
 
 import evprep.shards as shards_mod
 from evprep import atomic
-from evprep.cli import main
 from evprep.manifest import sha256_file
 from evprep.synth.h5_writer import write_dsec_events
+from tests.cli import evprep as run
 from tests.evprep.mvsec_fixtures import make_case, write_case
 from tests.evprep.split.fixtures import write_hand_made
 from tests.evprep.split.test_cli_split import HAND_FLAGS
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def run(*args: str) -> tuple[int, str]:
-    result = CliRunner().invoke(main, list(args))
-    return result.exit_code, result.output
 
 
 @pytest.fixture(scope="module")
@@ -147,8 +141,10 @@ def cli(*args: str) -> subprocess.CompletedProcess[str]:
                           timeout=300)
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=2)
 def test_a_really_full_disk_in_convert_and_split(tmp_path, tiny_fs, recordings):
+    """Slow because: real `python -m evprep` processes write onto a real 2 MB tmpfs that runs out of space; the fast
+    tests inject ENOSPC in Python and cannot show that HDF5's C code never meets the full disk (exit 1, not 139)."""
     data, gt = write_case(tmp_path, make_case(n_events=600_000, seconds=6.0, n_frames=30))
     out = tiny_fs / "out.h5"
     done = cli("convert", "mvsec", str(data), "--gt", str(gt), "-o", str(out), "-q")

@@ -9,16 +9,10 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from click.testing import CliRunner
 
-from evprep.cli import main
+from tests.cli import evprep as run
 from tests.evprep.split.fixtures import write_hand_made
 from tests.evprep.split.test_cli_split import HAND_FLAGS
-
-
-def run(*args: str) -> tuple[int, str]:
-    result = CliRunner().invoke(main, list(args))
-    return result.exit_code, result.output
 
 
 @pytest.fixture(scope="module")

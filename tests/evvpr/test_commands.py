@@ -57,9 +57,11 @@ def test_eval_refuses_a_non_positive_phi_before_any_work(tmp_path: Path):
 
 
 # -- init_run → eval, embed_shards --------------------------------------------------------------------
-@pytest.mark.slow
+@pytest.mark.slow(seconds=2)
 def test_init_run_writes_the_weights_a_training_run_starts_from(tiny_shards: Path, init_dir: Path, tmp_path: Path,
                                                                monkeypatch: pytest.MonkeyPatch):
+    """Slow because: it builds init.pt with init_run (NetVLAD k-means on the tiny shards) and starts a real training
+    to its first step; only that real start shows that the step-0 weights equal init.pt."""
     import evvpr.train as train_module
 
     saved: list[dict[str, torch.Tensor]] = []
@@ -80,8 +82,11 @@ def test_init_run_writes_the_weights_a_training_run_starts_from(tiny_shards: Pat
     assert not all(torch.equal(init["model"][k], saved[-1][k]) for k in first)  # and the step changed them
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=2)
 def test_eval_reads_the_checkpoint_of_init(tiny_shards: Path, init_dir: Path, tmp_path: Path):
+    """Slow because: it embeds every test bin of the tiny shards twice (library and command) with the network of
+    init.pt; hand-made descriptors (test_recall.py) cannot show that evaluate_run reads init.pt and writes its four
+    files."""
     from evvpr.evaluate import evaluate_run
 
     evaluation = evaluate_run(init_dir / "init.pt", tiny_shards, out_dir=tmp_path / "ev", phi_m=30.0)
@@ -95,8 +100,10 @@ def test_eval_reads_the_checkpoint_of_init(tiny_shards: Path, init_dir: Path, tm
     assert r.output.endswith(f"(counted as misses); wrote {init_dir / 'eval-test'}\n")
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=1)
 def test_embed_shards_writes_one_descriptor_per_bin_with_its_id(tiny_shards: Path, init_dir: Path, tmp_path: Path):
+    """Slow because: it runs the network over every train bin and every test bin of the tiny shards; only a real
+    embedding shows one descriptor per bin, in the order and with the ids of the shards."""
     from evprep.shards import ShardSet
     from evvpr.evaluate import embed_shards
 

@@ -81,10 +81,12 @@ def test_refusals(tmp_path: Path):
     assert r.output == "Error: --group: expected LABEL=GLOB, got 'oops'\n"
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=7)
 def test_netvlad_on_frames_against_events_and_seqslam(tiny_shards: Path, tmp_path: Path):
     """The Table 3 comparison on the tiny dataset: Event-VPR (EST), NetVLAD on the shards' intensity frames
-    (the same network with the frames representation), SeqSLAM; same queries, same φ."""
+    (the same network with the frames representation), SeqSLAM; same queries, same φ.
+    Slow because: it trains and evaluates two real networks and runs SeqSLAM; the table tests above read hand-written
+    recalls.json files and cannot show that three real methods' outputs line up."""
     pytest.importorskip("torch", reason="training needs the `train` extra (torch, torchvision, faiss)")
     runner = CliRunner()
     tiny_toml = str(Path(__file__).parents[2] / "pipelines" / "tiny.toml")

@@ -28,8 +28,10 @@ def torchrun(args: list[str]) -> subprocess.CompletedProcess[str]:
     return subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300, check=False)
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=29)
 def test_two_process_gloo_training_stops_resumes_and_validates(tiny_shards, tmp_path):
+    """Slow because: torchrun starts two real processes (gloo) twice, to stop and to resume; the sharded mining, both
+    ranks' tuples in one checkpoint and the gathered validation need a real second rank."""
     import torch
 
     from evprep.shards import ShardSet
@@ -82,10 +84,12 @@ main(prog_name="evvpr")
 """
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=12)
 def test_a_nan_on_one_rank_stops_every_rank(tiny_shards, tmp_path):
     """A loss that is not finite on one rank stops all of them at the same step (no rank is left waiting in a
-    collective), and nothing is saved from the poisoned weights: last.pt stays the one of step 0."""
+    collective), and nothing is saved from the poisoned weights: last.pt stays the one of step 0.
+    Slow because: two real processes under torchrun; only a real second rank can be left waiting in a collective,
+    which is what the test rules out."""
     script = tmp_path / "nan_on_rank_1.py"
     script.write_text(NAN_ON_RANK_1)
     out = tmp_path / "ddp"

@@ -43,8 +43,11 @@ def _test_recalls(out: Path) -> dict:
     return next(r for r in rows if r["recording"] == "all")
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=52)
 def test_training_beats_the_untrained_network_on_held_out_places(tmp_path):
+    """Slow because: learning shows only after real training, about 500 optimiser steps (pipelines/learning.toml: 4
+    epochs of 256 queries, 2 a step), and two evaluations; the few-step tests show that the weights change, not that
+    held-out recall rises."""
     shards = str(make_learning_dataset(tmp_path / "world", seed=0))
     _run("init", shards, "--out", str(tmp_path / "untrained"), "--config", CONFIG)
     _run("train", shards, "--out", str(tmp_path / "trained"), "--config", CONFIG)

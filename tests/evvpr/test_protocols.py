@@ -150,11 +150,13 @@ def test_compare_refuses_different_databases(tmp_path: Path):
                         "pass --allow-mismatch to compare anyway\n")
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=2)
 def test_eval_reports_the_protocols_beside_each_other(tiny_shards, tmp_path: Path):
     """`evvpr init` (no training needed) then `evvpr eval --exclude-same-recording 2 --database union`: the
     CSV has both protocols, the JSON the per-query top-1 data, the PR plot is drawn. On the tiny data (seeded,
-    so deterministic) excluding the own recording does not raise R@1: the temporal neighbours were hits."""
+    so deterministic) excluding the own recording does not raise R@1: the temporal neighbours were hits.
+    Slow because: it builds a real network with `evvpr init` and evaluates it on every test query of the tiny shards;
+    the hand-made cases above check each protocol alone, not that eval reports them together."""
     tiny = str(Path(__file__).resolve().parents[2] / "pipelines" / "tiny.toml")
     init = CliRunner().invoke(main, ["init", str(tiny_shards), "--out", str(tmp_path / "init"), "--config", tiny,
                                      "--set", "train.kmeans_samples=400", "-q"], catch_exceptions=False)

@@ -38,10 +38,12 @@ def test_recipe_is_valid_bash_and_checks_its_root(name: str, tmp_path: Path):
     assert result.stderr.strip().splitlines()[-1] == f"Error: {missing}: no such dataset folder"
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=59)
 def test_ablations_at_tiny_size(tmp_path: Path):
     """Both ablation recipes with --tiny on one small tiny dataset: every representation / backbone is
-    trained and evaluated, and the tables and charts are written."""
+    trained and evaluated, and the tables and charts are written.
+    Slow because: the recipes run as bash scripts, as a user runs them, training and evaluating nine networks; the
+    fast test of each recipe checks only its syntax and its refusal of a missing folder."""
     pytest.importorskip("torch", reason=NEEDS_TORCH)
     from evprep.synth.tiny import make_tiny_dataset
 
@@ -91,10 +93,12 @@ def _run(recipe: str, *args: str, **env: str) -> subprocess.CompletedProcess:
     return result
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=41)
 def test_mvsec_at_tiny_size(tmp_path: Path):
     """Event-VPR, NetVLAD on frames and SeqSLAM on the same queries; the frame baseline's network took the
-    shards' intensity frames (one input channel, representation frames)."""
+    shards' intensity frames (one input channel, representation frames).
+    Slow because: mvsec.sh runs as a user runs it (tiny data prepared, two networks trained and evaluated, SeqSLAM,
+    the comparison); the fast test checks only its syntax and its refusal of a missing folder."""
     pytest.importorskip("torch", reason=NEEDS_TORCH)
     out = tmp_path / "mvsec"
     _run("mvsec.sh", "--tiny", str(out))
@@ -107,11 +111,13 @@ def test_mvsec_at_tiny_size(tmp_path: Path):
     assert json.loads((out / "tiny" / "shards" / "manifest.json").read_text())["has_frames"]
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=101)
 def test_robotcar_and_transfer_at_tiny_size(tmp_path: Path):
     """Three tiny traversals stand in for sun/cloud, rain and night: the day model trains on sun_cloud only,
     the night model on night only, both are tested on the all-traversal test split (unseen rain included);
-    the transfer tests the `all` model on another world with φ = 60 m, every bin a test bin."""
+    the transfer tests the `all` model on another world with φ = 60 m, every bin a test bin.
+    Slow because: robotcar.sh and transfer_ddd17.sh run as a user runs them, each preparing its shards and training
+    or evaluating its networks; the fast test checks only their syntax and their refusal of a missing folder."""
     pytest.importorskip("torch", reason=NEEDS_TORCH)
     out = tmp_path / "robotcar"
     result = _run("robotcar.sh", "--tiny", str(out))

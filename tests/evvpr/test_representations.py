@@ -16,6 +16,7 @@ from evvpr.representations import (  # noqa: E402
     FourChannel,
     Frames,
     InputTransform,
+    build_event_resize,
     build_representation,
 )
 from evvpr.representations.est import KernelMLP, fit_trilinear  # noqa: E402
@@ -197,6 +198,73 @@ def test_custom_crop_and_resize():
 
     with pytest.raises(ConfigError, match=r"model\.crop: crop 6x7 is larger than the sensor 8x6"):
         InputTransform(ModelConfig(input="custom", crop="6x7"), (8, 6))
+
+
+def test_est_gradients_are_the_same_on_every_run_with_several_threads():
+    """The table EST's backward sums in a fixed order: with 2 threads, advanced indexing (table[i]) gave a
+    different kernel gradient on each run, which made whole CPU trainings unrepeatable."""
+    generator = torch.Generator().manual_seed(0)
+    n = 300_000
+    ev = torch.stack([torch.randint(0, 32, (n,), generator=generator).float(),
+                      torch.randint(0, 24, (n,), generator=generator).float(), torch.rand(n, generator=generator),
+                      torch.randint(0, 2, (n,), generator=generator).float() * 2 - 1, torch.zeros(n)], dim=1)
+    weights = torch.rand(1, 10, 24, 32, generator=generator)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        gradients = []
+        for _ in range(4):
+            torch.manual_seed(0)
+            est = EST((32, 24), channels=5)
+            (est(EventBatch(ev, 1)) * weights).sum().backward()
+            gradients.append(torch.cat([p.grad.flatten() for p in est.parameters()]))
+    finally:
+        torch.set_num_threads(threads)
+    assert all(torch.equal(gradients[0], g) for g in gradients[1:])
+
+
+def test_event_resize_moves_every_event_into_the_small_grid_once():
+    """resize_mode = "events": a 346×260 sensor to 128×96, every pixel's event lands in the pixel of the small
+    grid that covers it, so the event-frame grid sums to the event count (bilinear resizing loses events)."""
+    width, height = 346, 260
+    xs, ys = torch.meshgrid(torch.arange(width), torch.arange(height), indexing="xy")
+    n = width * height
+    ev = torch.stack([xs.flatten().float(), ys.flatten().float(), torch.full((n,), 0.5), torch.ones(n),
+                      torch.zeros(n)], dim=1)
+    cfg = ModelConfig(input="custom", resize="128x96", resize_mode="events", representation="ef")
+    resize = build_event_resize(cfg, (width, height))
+    assert resize is not None and resize.output_size == (128, 96)
+    moved = resize(EventBatch(ev, 1)).events
+    assert moved.shape == ev.shape and moved[:, 2:].equal(ev[:, 2:])
+    assert int(moved[:, 0].max()) == 127 and int(moved[:, 1].max()) == 95
+    assert torch.equal(moved[:, 0], torch.floor(ev[:, 0] * 128 / 346))  # ⌊x·W′/w⌋
+    grid = EventFrame((128, 96))(EventBatch(moved, 1))
+    assert float(grid.sum()) == n
+    # each small pixel covers 2 or 3 sensor columns and 2 or 3 rows: 4 to 9 events
+    assert set(grid[0, 1].unique().tolist()) <= {4.0, 6.0, 9.0}
+    # bilinear resizing reads columns 0, 1, 3, 4, … for the first output columns: an event at x = 2 is lost
+    bilinear = InputTransform(ModelConfig(input="custom", resize="128x96", resize_mode="bilinear"), (width, height))
+    one = events((2, 0, 0.5, 1, 0))
+    assert float(bilinear(EventFrame((width, height))(EventBatch(one, 1))).abs().sum()) == 0
+    assert float(EventFrame((128, 96))(resize(EventBatch(one, 1))).sum()) == 1
+    # the network's own transform leaves the grid at its size (only the normalisation is left to do)
+    assert InputTransform(cfg, (width, height))(grid).shape == (1, 2, 96, 128)
+
+
+def test_event_resize_crops_the_centre_and_drops_the_events_outside():
+    cfg = ModelConfig(input="custom", crop="4x2", resize="2x1", resize_mode="events", representation="ef")
+    resize = build_event_resize(cfg, (8, 6))  # crop columns 2..5, rows 2..3
+    ev = events((2, 2, 0.1, 1, 0), (5, 3, 0.2, -1, 0), (1, 2, 0.3, 1, 0), (6, 3, 0.4, 1, 0), (3, 4, 0.5, 1, 0),
+                (4, 3, 0.6, 1, 1))
+    moved = resize(EventBatch(ev, 2)).events
+    assert torch.equal(moved, events((0, 0, 0.1, 1, 0), (1, 0, 0.2, -1, 0), (1, 0, 0.6, 1, 1)))
+    assert build_event_resize(ModelConfig(input="custom", resize="2x1"), (8, 6)) is None  # other modes: on grids
+    # frames are images: averaged over the sensor pixels each output pixel covers
+    frames_cfg = ModelConfig(input="custom", crop="4x2", resize="2x1", resize_mode="events", representation="frames")
+    assert build_event_resize(frames_cfg, (8, 6)) is None
+    image = torch.arange(48, dtype=torch.float32).view(1, 1, 6, 8)
+    averaged = [[[[(18 + 19 + 26 + 27) / 4, (20 + 21 + 28 + 29) / 4]]]]
+    assert InputTransform(frames_cfg, (8, 6))(image).tolist() == averaged
 
 
 def test_rms_normalisation_removes_each_samples_gain():

@@ -86,8 +86,11 @@ def test_version_1_checkpoints_load_unverified(tmp_path):
     assert load_checkpoint(path)["state"] == {"step": 1}
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=7)
 def test_resume_refuses_a_damaged_last_pt(one_epoch, tiny_shards, tmp_path):
+    """Slow because: it resumes the last.pt of a real one-epoch training (the module's one_epoch);
+    test_a_flipped_byte_or_truncation_is_refused checks load_checkpoint alone, not that `train --resume` refuses the
+    file in one line."""
     damaged = copy_run(one_epoch, tmp_path / "damaged")
     flip_tensor_byte(damaged / "last.pt")
     r = run(["train", str(tiny_shards), "--out", str(damaged), "--resume", "-q", "--set", "train.epochs=2"])
@@ -96,8 +99,10 @@ def test_resume_refuses_a_damaged_last_pt(one_epoch, tiny_shards, tmp_path):
     assert r.output.count("\n") == 1
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=5)
 def test_resume_refuses_other_shards(one_epoch, tiny_shards, tmp_path):
+    """Slow because: it builds a second tiny shard set and resumes the real one-epoch run on it: the refusal compares
+    the manifest digest that a real training stored with that of other real shards."""
     from evprep.synth.tiny import make_tiny_dataset
 
     other = make_tiny_dataset(tmp_path / "other", seed=1, frames=True)
@@ -109,8 +114,10 @@ def test_resume_refuses_other_shards(one_epoch, tiny_shards, tmp_path):
     assert f"the run was trained on {tiny_shards.resolve()}, manifest sha256 " in r.output
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=8)
 def test_resume_with_more_epochs_continues_a_finished_run(one_epoch, tiny_shards, tmp_path):
+    """Slow because: it trains a second epoch on top of the real one-epoch run; only real steps show the weights, the
+    step count and the metrics rows continuing past a finished run."""
     extended = copy_run(one_epoch, tmp_path / "extended")
     before = load_checkpoint(extended / "last.pt")
     assert before["state"]["finished"] and before["state"]["epoch"] == 1
@@ -127,8 +134,10 @@ def test_resume_with_more_epochs_continues_a_finished_run(one_epoch, tiny_shards
     assert "run already finished (2 epochs done); nothing to do" in again.output
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=3)
 def test_a_nan_loss_stops_without_saving(tiny_shards, tmp_path, monkeypatch):
+    """Slow because: it runs a real training through the CLI up to its first step (NetVLAD k-means, the first mining,
+    last.pt of step 0): the run that the NaN must leave as it was and the error must name."""
     real_loss = evvpr.train.batch_loss
     calls = {"n": 0}
 
@@ -149,10 +158,12 @@ def test_a_nan_loss_stops_without_saving(tiny_shards, tmp_path, monkeypatch):
     assert all(torch.isfinite(v).all() for v in last["model"].values() if v.is_floating_point())
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=2)
 def test_weights_gone_infinite_are_never_saved(tiny_shards, tmp_path, monkeypatch):
     """An optimiser step that leaves an infinite weight (as a huge learning rate does): the checkpoint after it
-    is refused, the one before stays."""
+    is refused, the one before stays.
+    Slow because: as for the NaN loss, a real training runs up to its first step, so that the last.pt of step 0 it
+    keeps is a real one."""
     real_build = evvpr.train.build_optimiser
 
     def exploding(model, config):

@@ -35,8 +35,10 @@ def trained_run(tiny_shards, tmp_path_factory) -> Path:
     return out
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=25)
 def test_train_writes_the_run_directory(trained_run):
+    """Slow because: it reads the run of a whole two-epoch training with real validation (the module's trained_run);
+    the fast trainer tests train a few steps without validation or script it, so they write no real R@5 rows."""
     names = {p.name for p in trained_run.iterdir()}
     assert {"config.toml", "metrics.csv", "last.pt", "best.pt"} <= names
     config = (trained_run / "config.toml").read_text()
@@ -53,8 +55,11 @@ def test_train_writes_the_run_directory(trained_run):
     assert torch.load(trained_run / "best.pt", weights_only=True)["format"] == "evvpr.checkpoint"
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=3)
 def test_eval_writes_recalls(trained_run, tiny_shards, tmp_path):
+    """Slow because: it evaluates the really trained run (the module's trained_run) over the test split; the recall
+    tests on hand-made descriptors (test_recall.py) cannot show that eval finds the run's checkpoint and writes the
+    tables and the plot."""
     result = run(["eval", str(trained_run), str(tiny_shards), "-o", str(tmp_path / "ev"), "-q"])
     assert result.exit_code == 0, result.output
     assert "without a database bin within 20 m (counted as misses)" in result.output
@@ -66,8 +71,10 @@ def test_eval_writes_recalls(trained_run, tiny_shards, tmp_path):
     assert (tmp_path / "ev" / "recall_at_n.png").stat().st_size > 1000
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=2)
 def test_embed_writes_descriptors(trained_run, tiny_shards, tmp_path):
+    """Slow because: it runs the trained network (the module's trained_run) over all 182 test bins; only real
+    descriptors show one unit-norm row per bin and id."""
     out = tmp_path / "d.h5"
     result = run(["embed", str(trained_run / "last.pt"), str(tiny_shards), "-o", str(out), "--split", "test", "-q"])
     assert result.exit_code == 0, result.output
@@ -81,9 +88,11 @@ def test_embed_writes_descriptors(trained_run, tiny_shards, tmp_path):
     assert again.exit_code == 1 and "output exists; pass --overwrite to replace it" in again.output
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=32)
 def test_resume_gives_the_same_weights(tiny_shards, tmp_path):
-    """Uninterrupted vs stopped at step 2 (inside the first cache chunk) and resumed: identical weights on CPU."""
+    """Uninterrupted vs stopped at step 2 (inside the first cache chunk) and resumed: identical weights on CPU.
+    Slow because: it trains three times (uninterrupted, stopped, resumed) for whole epochs; equality after a stop
+    inside a cache chunk needs steps on both sides of the stop, which a one-step test does not have."""
     full, split = tmp_path / "full", tmp_path / "split"
     common = ["--config", TINY, "-q", *FAST, "--set", "train.val_fraction=0", "--set", "train.batch_size=1",
               "--set", "model.resize=24x32", "--set", "mining.cache_refresh=8"]  # one chunk of 8 queries per epoch
@@ -103,8 +112,10 @@ def test_resume_gives_the_same_weights(tiny_shards, tmp_path):
     assert steps == sorted(set(steps))  # no duplicated rows after the resume
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=1)
 def test_cli_refusals(tiny_shards, trained_run, tmp_path):
+    """Slow because: the refusal of a --resume that changes train.lr reads the config of a real checkpoint, the one
+    the module's trained_run writes; the other refusals would be fast on their own."""
     r = run(["train", str(tiny_shards), "--out", str(trained_run), "--config", TINY, "-q"])
     assert r.exit_code == 1
     assert r.output == (f"Error: {trained_run}: the run directory already has a checkpoint; pass --resume to "
@@ -133,8 +144,10 @@ def test_help_lists_the_commands():
     assert all(name in r.output for name in ("train", "eval", "embed"))
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=12)
 def test_cache_is_refreshed_every_cache_refresh_queries_with_current_weights(tiny_shards, tmp_path, monkeypatch):
+    """Slow because: it trains a whole epoch of 12 queries with three cache refreshes, each embedding the database
+    with the weights of its time; a one-step test sees a single refresh."""
     import evvpr.train as train_module
     from evvpr.config import load_config
 

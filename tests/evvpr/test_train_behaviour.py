@@ -129,10 +129,12 @@ def test_validation_on_the_test_split(tiny_shards):
     assert len(data.query_rows) > len(holdout.query_rows)
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=20)
 def test_augmentation_is_the_same_across_a_resume(tiny_shards, tmp_path):
     """Shift and event dropout on: stopped at step 2 (inside the chunk) and resumed, the run ends with the
-    weights of an uninterrupted one; without augmentation the weights differ (so it was on)."""
+    weights of an uninterrupted one; without augmentation the weights differ (so it was on).
+    Slow because: four trainings of a whole epoch (uninterrupted, stopped, resumed, without augmentation); the
+    augmentation's random state must survive a stop inside a chunk, which needs steps on both sides of it."""
     aug = [*SMALL, "train.augment_shift_px=6", "train.augment_drop=0.3"]
     full = train_module.fit(tiny_shards, tmp_path / "full", load_config(TINY, aug), progress=False)
     train_module.fit(tiny_shards, tmp_path / "split", load_config(TINY, [*aug, "train.max_steps=2"]), progress=False)

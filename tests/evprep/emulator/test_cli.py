@@ -9,13 +9,12 @@ import cv2
 import h5py
 import numpy as np
 import pytest
-from click.testing import CliRunner
 
-from evprep.cli import main
 from evprep.emulator import DvsParams, emulate, kernels
 from evprep.emulator.v2e_text import read_v2e_text
 from evprep.events import EventChunk
 from evprep.recording import Recording
+from tests.cli import evprep as run
 
 W, H = 64, 48
 
@@ -34,13 +33,6 @@ def folder(tmp_path: Path) -> Path:
     for k in range(10):
         cv2.imwrite(str(d / f"frame_{k:04d}.png"), scene(k))
     return d
-
-
-def run(*args: str) -> tuple[int, str]:
-    result = CliRunner().invoke(main, [str(a) for a in args])
-    if result.exception and not isinstance(result.exception, SystemExit):
-        raise result.exception
-    return result.exit_code, result.output
 
 
 def test_image_folder_with_frame_rate_to_recording(folder: Path, tmp_path: Path) -> None:

@@ -72,9 +72,11 @@ def test_state_dtype_follows_v2e(cutoff_hz: float) -> None:
     assert em.photoreceptor.dtype == expected and em.memorised_brightness.dtype == expected
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=1)
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_dim_slow_flicker_gives_the_float64_counts(backend: str) -> None:
+    """Slow because: it runs 450 frames of a dim flicker, for the slowly creeping float32 state to end on other
+    counts than float64, and the loop reference (LoopDvsEmulator) steps through every sub-step of them."""
     frames = dim_flicker()
     dt_us = 3333
     float64_count = reference_count(frames, dt_us, np.float64)
@@ -86,9 +88,11 @@ def test_dim_slow_flicker_gives_the_float64_counts(backend: str) -> None:
         assert count == float64_count, type(em).__name__
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=1)
 def test_lin_log_round_trip_is_exact_over_thousands_of_frames() -> None:
-    """Up-and-down ramps: every ON threshold added is removed again, so B returns to L exactly, every time."""
+    """Up-and-down ramps: every ON threshold added is removed again, so B returns to L exactly, every time.
+    Slow because: it steps 3001 frames (50 round trips), so that a rounding error that builds up over many returns
+    would show; one ramp checks a single return."""
     width, height, period = 32, 24, 60
     rng = np.random.default_rng(5)
     base = cv2.GaussianBlur((rng.random((height, width)) * 60 + 30).astype(np.float32), (0, 0), 1.0)
@@ -175,12 +179,14 @@ def test_unknown_or_missing_backend_is_a_clear_error(monkeypatch: pytest.MonkeyP
     assert DvsEmulator(default_params(), 4, 4).backend == "numpy"
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=1)
 @pytest.mark.parametrize("sigma", [0.0, 0.03])
 @pytest.mark.parametrize("cutoff_hz", [300.0, 0.0])
 def test_counts_and_state_follow_torch_promotion(sigma: float, cutoff_hz: float) -> None:
     """The noise-free model written with torch tensors as v2e holds them (a float64 frame tensor, a float32
-    lin-log frame, int32 counts times a Python-float or float32 threshold) gives our counts and B exactly."""
+    lin-log frame, int32 counts times a Python-float or float32 threshold) gives our counts and B exactly.
+    Slow because: each of the four cases runs 150 frames twice, through the emulator and written out in real torch
+    tensors; only torch itself, not a numpy imitation, shows that its type promotion gives our counts."""
     torch = pytest.importorskip("torch")
     params = NOISE_FREE.with_overrides(sigma_thres=sigma, cutoff_hz=cutoff_hz)
     frames = dim_flicker(150)

@@ -17,7 +17,7 @@ import pytest
 
 from tests.evprep.prepare.conftest import COPIES, Sample, shard_checksums
 
-pytestmark = pytest.mark.slow
+pytestmark = pytest.mark.slow(seconds=12)  # per test, measured under the 2-worker suite
 REPO = Path(__file__).resolve().parents[3]
 
 
@@ -101,6 +101,8 @@ def _check_complete(out: Path, sample: Sample, reference) -> None:
 
 
 def test_external_cluster_survives_a_killed_worker(cluster, sample: Sample, reference, tmp_path: Path):
+    """Slow because: it starts a real Dask scheduler and two worker processes and kills one with SIGKILL mid-run;
+    only a real worker process can die holding a task."""
     address, workers = cluster
     out = tmp_path / "out"
     proc = _prepare_process(["robotcar", sample.root("robotcar"), "-o", out, "--config", sample.config,
@@ -125,6 +127,8 @@ def test_external_cluster_survives_a_killed_worker(cluster, sample: Sample, refe
 
 
 def test_interrupted_run_resumes_to_the_same_result(sample: Sample, reference, tmp_path: Path):
+    """Slow because: a real `python -m evprep prepare` process with its LocalCluster gets SIGINT mid-run and is
+    rerun; only a real process shows exit 130 and a ledger that the rerun can trust."""
     out = tmp_path / "out"
     args = ["robotcar", sample.root("robotcar"), "-o", out, "--config", sample.config, "--workers", "1"]
     proc = _prepare_process(args)

@@ -11,7 +11,7 @@ import pytest
 
 from tests.evprep.prepare.conftest import COPIES, Sample, invoke, shard_checksums
 
-pytestmark = pytest.mark.slow
+pytestmark = pytest.mark.slow(seconds=5)  # per test, measured under the 2-worker suite
 
 
 def _prepare(dataset: str, root: Path, out: Path, config: Path, *extra: str) -> tuple[int, str]:
@@ -20,6 +20,9 @@ def _prepare(dataset: str, root: Path, out: Path, config: Path, *extra: str) -> 
 
 @pytest.mark.parametrize("fmt", ["mvsec", "ddd17", "brisbane", "robotcar"])
 def test_prepare_equals_sequential_commands(fmt: str, sample: Sample, reference, tmp_path: Path):
+    """Slow because: every `prepare` starts a Dask LocalCluster of worker processes, and this test converts every
+    recording of the layout twice (prepare and the sequential reference); test_discover.py checks only discovery, not
+    the shards."""
     out = tmp_path / "out"
     code, output = _prepare(fmt, sample.root(fmt), out, sample.config)
     assert code == 0, output
@@ -43,7 +46,9 @@ def test_prepare_equals_sequential_commands(fmt: str, sample: Sample, reference,
 
 def test_catalog_mixes_kinds(sample: Sample, tmp_path: Path):
     """A catalog of an MVSEC pair, a DDD17 drive, a Brisbane traverse and an event HDF5 file (an evprep
-    recording, read back through `convert h5`): the same shards as the four convert commands + split."""
+    recording, read back through `convert h5`): the same shards as the four convert commands + split.
+    Slow because: it converts four recordings with the sequential commands and again through `prepare` on a
+    LocalCluster of worker processes; only both real paths give shards to compare."""
     raw = sample.raw
     seq = tmp_path / "seq"
     seq.mkdir()
@@ -92,6 +97,8 @@ file = "events.h5"
 
 
 def test_damaged_recording_is_reported_and_the_others_convert(sample: Sample, tmp_path: Path):
+    """Slow because: three `prepare` runs, each on a LocalCluster of worker processes, convert real recordings; only
+    a real conversion meets the truncated HDF5 file beside good ones and shows the ledger across reruns."""
     root = tmp_path / "ddd17"
     root.mkdir()
     for name in ("day1", "day2"):
@@ -130,6 +137,8 @@ def test_damaged_recording_is_reported_and_the_others_convert(sample: Sample, tm
 
 
 def test_fail_fast_stops_at_the_first_failure(sample: Sample, tmp_path: Path):
+    """Slow because: `prepare` starts a LocalCluster of worker processes to convert real bags; only real tasks show
+    that the first failure stops the run with one error line."""
     root = tmp_path / "mvsec"
     root.mkdir()
     (root / "a_data.bag").write_bytes(b"#ROSBAG V2.0\n" + b"\0" * 100)
@@ -144,6 +153,8 @@ def test_fail_fast_stops_at_the_first_failure(sample: Sample, tmp_path: Path):
 
 
 def test_changed_input_is_converted_again(sample: Sample, tmp_path: Path):
+    """Slow because: two `prepare` runs on a LocalCluster of worker processes convert the real Brisbane recordings;
+    only a real run writes the fingerprints that the second run compares."""
     root = tmp_path / "brisbane"
     shutil.copytree(sample.root("brisbane"), root)
     out = tmp_path / "out"

@@ -7,9 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
 
-from evprep.cli import main
 from evprep.cli.common import error_line
 from evprep.errors import SourceError
 from evprep.events import EventChunk
@@ -43,11 +41,6 @@ def read_packets(bag: Path) -> list[EventPacketMessage]:
 
 def all_events(source: RosbagSource) -> EventChunk:
     return EventChunk.concatenate(list(source.events()))
-
-
-def run(*args: object) -> tuple[int, str]:
-    result = CliRunner().invoke(main, [str(a) for a in args])
-    return result.exit_code, result.output
 
 
 # -- EVT3: the realdata facts, a per-word reference and (when installed) faery ------------------------------

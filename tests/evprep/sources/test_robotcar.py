@@ -8,9 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from click.testing import CliRunner
 
-from evprep.cli import main
 from evprep.emulator import params_from_preset, prepare_frame
 from evprep.errors import FormatError, SourceError
 from evprep.recording import Recording
@@ -25,15 +23,9 @@ from evprep.synth.robotcar_writer import (
     write_bayer_png,
     write_traversal,
 )
+from tests.cli import evprep as run
 
 NAME = "2014-11-18-13-20-12"
-
-
-def run(*args: object) -> tuple[int, str]:
-    result = CliRunner().invoke(main, [str(a) for a in args])
-    if result.exception and not isinstance(result.exception, SystemExit):
-        raise result.exception
-    return result.exit_code, result.output
 
 
 @pytest.fixture(scope="module")

@@ -16,6 +16,7 @@ from evprep.geo import track_from_local
 from evprep.recording import RecordingWriter
 from evprep.split.config import FIELD_NAMES
 from evprep.synth.tiny import write_straight_drive
+from tests.cli import evprep as run
 from tests.evprep.split.fixtures import write_hand_made
 
 # The hand-made case (split_fixtures.py) with seed 1 puts cell 0 (road metres 5..95) into the test split.
@@ -35,11 +36,6 @@ def split_dir(recordings: list[Path], tmp_path_factory: pytest.TempPathFactory) 
     result = CliRunner().invoke(main, ["split", *map(str, recordings), "-o", str(out), *HAND_FLAGS])
     assert result.exit_code == 0, result.output
     return out
-
-
-def run(*args: str) -> tuple[int, str]:
-    result = CliRunner().invoke(main, list(args))
-    return result.exit_code, result.output
 
 
 def test_split_prints_the_summary(recordings: list[Path], tmp_path: Path) -> None:

@@ -50,8 +50,10 @@ def tiny_all_formats(tmp_path_factory):
     return out, res.output.splitlines()
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=9)
 def test_synth_writes_every_layout_and_reuses_it(tiny_all_formats):
+    """Slow because: the module's fixture renders the tiny sample (a street emulated at 346×260) and writes it in all
+    four raw layouts; only a real render shows each layout's files and that a second synth reuses them."""
     out, lines = tiny_all_formats
     assert [line.split(" (")[0] for line in lines] == [
         f"wrote {out / 'mvsec' / 'day1_data.bag'} and day1_gt.bag",
@@ -73,8 +75,10 @@ def _convert(args, tmp_path, name):
     return out
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=2)
 def test_every_format_passes_through_its_converter(tiny_all_formats, tmp_path):
+    """Slow because: it converts the four rendered recordings (over 300 000 events each) with their real converters;
+    the converters' tests on hand-made files cannot show that one traversal in four formats agrees on place and time."""
     raw, _ = tiny_all_formats
     m = raw / "mvsec"
     recordings = {

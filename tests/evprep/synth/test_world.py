@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from evprep.synth import render_kernel
 from evprep.synth.traverse import Traversal, TraversalSpec, local_to_wgs84, plan_motion
 from evprep.synth.world import CONDITIONS, Town, make_route
 
@@ -22,6 +23,20 @@ def test_the_same_seed_gives_the_same_town(town):
     other = Town(seed=3, approx_length_m=500)
     a = town.render(40.0, -1.8, 0.0, CONDITIONS["day"])
     assert np.array_equal(a, other.render(40.0, -1.8, 0.0, CONDITIONS["day"]))
+
+
+@pytest.mark.skipif(not render_kernel.HAVE_NUMBA, reason="the compiled renderer needs numba (the `fast` extra)")
+@pytest.mark.parametrize("condition", sorted(CONDITIONS))
+def test_the_compiled_renderer_gives_numpys_image_bit_for_bit(town, condition):
+    """Along a traversal (straights, corners, junctions, lamp pools, both facades, road, sky, fog), with a
+    lamp phase, the compiled kernel and the numpy expressions give the same float32 image."""
+    cond = CONDITIONS[condition]
+    motion = plan_motion(town, TraversalSpec("t", seed=4, distance_m=450, render_hz=20))
+    for k in range(0, len(motion.t_us), 25):
+        args = (float(motion.s[k]), float(motion.lateral[k]), float(motion.yaw[k]), cond, 0.37 * k, town.camera)
+        numpy_image = town._render_numpy(*args)
+        assert numpy_image.dtype == np.float32
+        assert np.array_equal(town._render_compiled(*args), numpy_image), (condition, k)
 
 
 def test_places_look_different_from_each_other_and_alike_across_small_offsets(town):
@@ -58,8 +73,10 @@ def test_gps_follows_the_route_with_the_asked_noise(town):
     assert np.all(np.diff(t) == 200_000)
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=4)
 def test_events_and_frames_of_a_short_traversal(town):
+    """Slow because: it renders and emulates every frame of a 6 m traversal at 100 Hz at the DAVIS346 size (346×260);
+    the render tests above check single images, not a traversal's event stream and frame rate."""
     tr = Traversal(town, TraversalSpec("t", seed=2, distance_m=6, render_hz=100))
     chunks = list(tr.events())
     t = np.concatenate([c.t for c in chunks])
@@ -69,8 +86,10 @@ def test_events_and_frames_of_a_short_traversal(town):
     assert frames[0][1].dtype == np.uint8 and frames[0][1].shape == (260, 346)
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=1)
 def test_one_pass_gives_the_aps_frames_and_night_is_darker_and_noisier(town):
+    """Slow because: it renders and emulates two 8 m traversals (day and night) and the day's frames a second time;
+    single images show neither the night's shot noise in events nor that one pass gives the frames of a separate one."""
     day = Traversal(town, TraversalSpec("d", seed=2, start_s_m=60, distance_m=8, start_speed_mps=8, render_hz=100))
     frames: list = []
     day_events = np.concatenate([c.y for c in day.events(frames_out=frames)])
