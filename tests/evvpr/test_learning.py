@@ -7,7 +7,8 @@ pairs a day bin with a night bin (the night is contrast-inverted and noisier), s
 learn is what stays the same across conditions; a place is a pattern that bins within λ share. Measured on
 this machine (world seed 0, R@1 / R@5 of the 188 night test queries, untrained → trained): train.seed 0
 57.4 → 88.8 / 75.0 → 98.4, seed 1 56.4 → 87.8 / 73.9 → 96.3, seed 2 56.4 → 89.4 / 69.1 → 97.3
-(docs/trainer.md, "Does it learn?"). A trainer whose steps do nothing (train.lr=1e-9) scores R@1 43.6 / R@5
+(docs/trainer.md, "Does it learn?"); seed 0 with the repeatable EST backward (2026-12-17): 57.4 → 91.5 /
+75.0 → 98.9. A trainer whose steps do nothing (train.lr=1e-9) scores R@1 43.6 / R@5
 84.0: the BatchNorm statistics alone lower R@1 and raise R@5 by 9 points, so both margins are required.
 """
 
