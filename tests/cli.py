@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from click.testing import CliRunner, Result
+from click.testing import CliRunner
 
 
 def evprep(*args: object) -> tuple[int, str]:
@@ -15,9 +15,3 @@ def evprep(*args: object) -> tuple[int, str]:
         raise result.exception
     return result.exit_code, result.output
 
-
-def evvpr(*args: object) -> Result:
-    """``evvpr ARGS…``; an exception that is not a click exit propagates (a traceback is a failure)."""
-    from evvpr.cli import main
-
-    return CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)

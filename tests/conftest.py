@@ -33,6 +33,6 @@ def expected_seconds(item: pytest.Item) -> float:
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     cost: dict[str, float] = {}
     for item in items:
-        cost[item.nodeid.split("::")[0]] = cost.get(item.nodeid.split("::")[0], 0.0) + expected_seconds(item)
+        cost[item.location[0]] = cost.get(item.location[0], 0.0) + expected_seconds(item)
     # a stable sort: files of equal cost, and the tests inside a file, keep their order
-    items.sort(key=lambda item: -cost[item.nodeid.split("::")[0]])
+    items.sort(key=lambda item: -cost[item.location[0]])

@@ -1,5 +1,5 @@
 """The town's per-pixel rendering compiled (numba, the ``fast`` extra): one pass over the pixels instead of
-about forty numpy passes, a few times faster (docs/quickstart.md, "How long it takes").
+about forty numpy passes (docs/quickstart.md, "Where the time went").
 
 It computes :meth:`evprep.synth.world.Town.render` operation for operation, in the dtypes numpy uses there
 (NEP 50: float64 where a numpy float64 scalar meets a float32 array, float32 where a Python float does), with
@@ -64,7 +64,7 @@ def _sample(rows: np.ndarray, cols: np.ndarray, offsets: np.ndarray, flat: np.nd
 def _python_mod(a: float, b: float) -> float:
     """np.mod for b > 0: the remainder with the divisor's sign."""
     m = np.fmod(a, b)
-    if m != 0.0 and m < 0.0:
+    if m < 0.0:
         m += b
     return m
 

@@ -35,7 +35,8 @@ def build_representation(config: ModelConfig, sensor_size: tuple[int, int], *, i
 
 def input_geometry(config: ModelConfig, sensor_size: tuple[int, int]) -> tuple[tuple[int, int] | None,
                                                                                 tuple[int, int] | None, str]:
-    """The (height, width) of the centred crop and of the resize (None: none), and the resize mode."""
+    """The (height, width) of the centred crop and of the resize (None: none), and the resize mode (``area``
+    for the frames representation where ``events`` is asked for)."""
     width, height = sensor_size
     if config.input == "reference":
         side = min(width, height)
@@ -49,7 +50,10 @@ def input_geometry(config: ModelConfig, sensor_size: tuple[int, int]) -> tuple[t
         from evprep.errors import ConfigError
 
         raise ConfigError(f"crop {crop[1]}x{crop[0]} is larger than the sensor {width}x{height}", where="model.crop")
-    return crop, _height_width(size_or_none(config.resize, "model.resize")), config.resize_mode
+    mode = config.resize_mode
+    if mode == "events" and config.representation == "frames":
+        mode = "area"  # frames are an image: each pixel the mean of the sensor pixels it covers
+    return crop, _height_width(size_or_none(config.resize, "model.resize")), mode
 
 
 class EventResize(nn.Module):
@@ -92,7 +96,7 @@ class EventResize(nn.Module):
 def build_event_resize(config: ModelConfig, sensor_size: tuple[int, int]) -> EventResize | None:
     """The event-coordinate crop and resize of ``resize_mode = "events"``; None for the other modes."""
     crop, resize, mode = input_geometry(config, sensor_size)
-    if mode != "events" or config.representation == "frames":  # frames are images: InputTransform averages them
+    if mode != "events":
         return None
     return EventResize(crop, resize, sensor_size)
 
@@ -111,9 +115,7 @@ class InputTransform(nn.Module):
     def __init__(self, config: ModelConfig, sensor_size: tuple[int, int]):
         super().__init__()
         crop, resize, mode = input_geometry(config, sensor_size)
-        if mode == "events" and config.representation == "frames":
-            mode = "area"  # the image's counterpart: each pixel the mean of the sensor pixels it covers
-        elif mode == "events":  # done on the events already (EventResize): the grid has its final size
+        if mode == "events":  # done on the events already (EventResize): the grid has its final size
             crop = resize = None
         self.crop: tuple[int, int] | None = crop
         self.resize: tuple[int, int] | None = resize
